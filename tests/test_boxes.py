@@ -1,0 +1,172 @@
+"""Box utilities against plain Python loops (VOC inclusive-pixel convention)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from wsl_gym.data.boxes import (
+    batched_nms,
+    box_area,
+    box_iou,
+    box_xyxy_valid,
+    clip_boxes,
+    nms,
+    paired_box_iou,
+)
+
+N_CASES = 200
+
+
+def iou_loop(a: list[float], b: list[float]) -> float:
+    """IoU of two xyxy boxes with inclusive pixels, written out by hand."""
+    iw = max(min(a[2], b[2]) - max(a[0], b[0]) + 1, 0)
+    ih = max(min(a[3], b[3]) - max(a[1], b[1]) + 1, 0)
+    inter = iw * ih
+    union = (a[2] - a[0] + 1) * (a[3] - a[1] + 1) + (b[2] - b[0] + 1) * (b[3] - b[1] + 1) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def nms_loop(boxes: np.ndarray, scores: np.ndarray, threshold: float) -> list[int]:
+    """Greedy NMS: best score first (ties by index), drop boxes with IoU > threshold."""
+    order = sorted(range(len(scores)), key=lambda i: (-scores[i], i))
+    suppressed = set()
+    keep = []
+    for position, i in enumerate(order):
+        if i in suppressed:
+            continue
+        keep.append(i)
+        for j in order[position + 1:]:
+            if iou_loop(list(boxes[i]), list(boxes[j])) > threshold:
+                suppressed.add(j)
+    return keep
+
+
+def random_boxes(rng: np.random.Generator, n: int, integer: bool) -> np.ndarray:
+    """(n, 4) valid xyxy boxes: on a small integer grid (touching, identical) or floats."""
+    if integer:
+        xy = rng.integers(0, 12, size=(n, 2))
+        wh = rng.integers(0, 8, size=(n, 2))
+    else:
+        xy = rng.uniform(0, 50, size=(n, 2))
+        wh = rng.uniform(0, 30, size=(n, 2))
+    return np.concatenate([xy, xy + wh], axis=1).astype(np.float64)
+
+
+@pytest.fixture(params=[False, True], ids=["float", "integer"])
+def cases(request) -> list[np.ndarray]:
+    rng = np.random.default_rng(1 + request.param)
+    return [random_boxes(rng, int(rng.integers(0, 25)), request.param) for _ in range(N_CASES)]
+
+
+def test_area_matches_loop(cases):
+    for boxes in cases:
+        expected = [(x2 - x1 + 1) * (y2 - y1 + 1) for x1, y1, x2, y2 in boxes.tolist()]
+        assert box_area(boxes).tolist() == expected
+
+
+def test_iou_matches_loop(cases):
+    for a, b in zip(cases[:-1], cases[1:], strict=True):
+        expected = [[iou_loop(p, q) for q in b.tolist()] for p in a.tolist()]
+        result = box_iou(a, b)
+        assert result.shape == (len(a), len(b))
+        assert result.tolist() == expected
+        if len(a) == len(b):
+            assert paired_box_iou(a, b).tolist() == np.diag(result).tolist()
+
+
+def test_iou_hand_cases():
+    square = [0, 0, 9, 9]  # 10 x 10 pixels
+    assert box_iou([square], [square])[0, 0] == 1.0
+    assert box_iou([square], [[10, 0, 19, 9]])[0, 0] == 0.0  # touching, no shared pixel
+    assert box_iou([square], [[9, 0, 18, 9]])[0, 0] == 10 / 190  # one shared column
+    assert box_iou([square], [[0, 0, 9, 4]])[0, 0] == 0.5  # half of it
+    assert box_iou([[3, 3, 3, 3]], [[3, 3, 3, 3]])[0, 0] == 1.0  # one pixel
+
+
+def test_iou_empty():
+    boxes = np.zeros((3, 4))
+    assert box_iou(np.zeros((0, 4)), boxes).shape == (0, 3)
+    assert box_iou(boxes, np.zeros((0, 4))).shape == (3, 0)
+    assert box_area(np.zeros((0, 4))).shape == (0,)
+
+
+def test_nms_matches_loop(cases):
+    rng = np.random.default_rng(3)
+    for boxes in cases:
+        scores = rng.integers(0, 4, size=len(boxes)).astype(float)  # many ties
+        threshold = float(rng.choice([0.0, 0.3, 0.5, 0.7]))
+        keep = nms(boxes, scores, threshold)
+        assert keep.dtype == np.int64
+        assert keep.tolist() == nms_loop(boxes, scores, threshold)
+
+
+def test_nms_ties_and_threshold():
+    boxes = np.array([[0, 0, 9, 9], [0, 0, 9, 9], [0, 0, 9, 4], [20, 20, 29, 29]], float)
+    scores = np.array([0.5, 0.5, 0.9, 0.5])
+    # box 2 is kept first; IoU(2, 0) = IoU(2, 1) = 0.5 exactly, not > 0.5, so 0 survives
+    # and (equal score, lower index) suppresses its identical twin 1
+    assert nms(boxes, scores, 0.5).tolist() == [2, 0, 3]
+    assert nms(boxes, scores, 0.49).tolist() == [2, 3]
+    assert nms(np.zeros((0, 4)), np.zeros(0), 0.5).tolist() == []
+
+
+def test_batched_nms_matches_loop(cases):
+    rng = np.random.default_rng(4)
+    for boxes in cases:
+        scores = rng.integers(0, 4, size=len(boxes)).astype(float)
+        labels = rng.integers(0, 3, size=len(boxes))
+        expected = []
+        for label in set(labels.tolist()):
+            idx = np.flatnonzero(labels == label)
+            expected += [int(idx[k]) for k in nms_loop(boxes[idx], scores[idx], 0.4)]
+        expected.sort(key=lambda i: (-scores[i], i))
+        assert batched_nms(boxes, scores, labels, 0.4).tolist() == expected
+
+
+def test_batched_nms_keeps_overlaps_of_other_labels():
+    boxes = np.array([[0, 0, 9, 9], [0, 0, 9, 9], [0, 0, 9, 9]], float)
+    kept = batched_nms(boxes, [0.2, 0.9, 0.5], [0, 0, 1], 0.5)
+    assert kept.tolist() == [1, 2]
+
+
+def test_clip_matches_loop(cases):
+    for boxes in cases:
+        expected = [[min(max(v, 0), limit) for v, limit in zip(box, (20, 10, 20, 10),
+                                                              strict=True)]
+                    for box in boxes.tolist()]
+        assert clip_boxes(boxes, width=21, height=11).tolist() == expected
+
+
+def test_valid():
+    boxes = [[0, 0, 0, 0], [0, 0, 5, 2], [3, 0, 2, 1], [0, 3, 1, 2], [0, 0, np.nan, 1]]
+    assert box_xyxy_valid(boxes).tolist() == [True, True, False, False, False]
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda: box_area(np.zeros((3, 5))),
+        lambda: box_iou(np.zeros(4), np.zeros((1, 4))),
+        lambda: clip_boxes(np.zeros((2, 2)), 10, 10),
+        lambda: nms(np.zeros((2, 4, 1)), np.zeros(2), 0.5),
+    ],
+    ids=["area", "iou", "clip", "nms"],
+)
+def test_wrong_box_shape(call):
+    with pytest.raises(ValueError, match=r"expected shape \(N, 4\), found"):
+        call()
+
+
+def test_wrong_scores_and_labels():
+    boxes = np.zeros((2, 4))
+    with pytest.raises(ValueError, match=r"scores: expected shape \(2,\), found \(3,\)"):
+        nms(boxes, np.zeros(3), 0.5)
+    with pytest.raises(ValueError, match=r"labels: expected shape \(2,\), found \(1,\)"):
+        batched_nms(boxes, np.zeros(2), [0], 0.5)
+    with pytest.raises(ValueError, match=r"scores: NaN at index 1"):
+        nms(boxes, [0.1, np.nan], 0.5)
+    with pytest.raises(ValueError, match=r"same number of boxes \(found 2 and 1\)"):
+        paired_box_iou(boxes, np.zeros((1, 4)))
+    with pytest.raises(ValueError, match=r"width and height must be >= 1 \(found 0 and 5\)"):
+        clip_boxes(boxes, 0, 5)

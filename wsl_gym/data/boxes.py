@@ -1,0 +1,121 @@
+"""Box utilities: area, IoU, NMS and clipping.
+
+Boxes are float ``xyxy`` arrays of shape (N, 4) in 0-based pixels with the PASCAL VOC
+inclusive-pixel convention: width = x2 - x1 + 1, height = y2 - y1 + 1, so a one-pixel box
+has x1 == x2. Every function computes in float64 and raises `ValueError` on wrong shapes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+
+def as_boxes(boxes: ArrayLike, name: str = "boxes") -> np.ndarray:
+    """Return `boxes` as a (N, 4) float64 array; raise ValueError naming `name` otherwise."""
+    array = np.asarray(boxes, dtype=np.float64)
+    if array.ndim != 2 or array.shape[1] != 4:
+        raise ValueError(f"{name}: expected shape (N, 4), found {array.shape}")
+    return array
+
+
+def box_xyxy_valid(boxes: ArrayLike) -> np.ndarray:
+    """(N, 4) xyxy -> (N,) bool: coordinates finite and x2 >= x1, y2 >= y1 (inclusive pixels)."""
+    b = as_boxes(boxes)
+    return np.isfinite(b).all(axis=1) & (b[:, 2] >= b[:, 0]) & (b[:, 3] >= b[:, 1])
+
+
+def box_area(boxes: ArrayLike) -> np.ndarray:
+    """(N, 4) xyxy -> (N,) area in pixels, (x2 - x1 + 1) * (y2 - y1 + 1) (VOC inclusive)."""
+    b = as_boxes(boxes)
+    return (b[:, 2] - b[:, 0] + 1) * (b[:, 3] - b[:, 1] + 1)
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of broadcast (..., 4) xyxy arrays (VOC inclusive); 0 where the union is not > 0."""
+    iw = np.maximum(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]) + 1, 0)
+    ih = np.maximum(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]) + 1, 0)
+    inter = iw * ih
+    area_a = (a[..., 2] - a[..., 0] + 1) * (a[..., 3] - a[..., 1] + 1)
+    area_b = (b[..., 2] - b[..., 0] + 1) * (b[..., 3] - b[..., 1] + 1)
+    union = area_a + area_b - inter
+    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+
+
+def box_iou(a: ArrayLike, b: ArrayLike) -> np.ndarray:
+    """(N, 4), (M, 4) xyxy -> (N, M) pairwise IoU, VOC inclusive-pixel areas."""
+    a, b = as_boxes(a, "a"), as_boxes(b, "b")
+    return _iou(a[:, None, :], b[None, :, :])
+
+
+def paired_box_iou(a: ArrayLike, b: ArrayLike) -> np.ndarray:
+    """(N, 4), (N, 4) xyxy -> (N,) IoU of a[i] with b[i], VOC inclusive-pixel areas."""
+    a, b = as_boxes(a, "a"), as_boxes(b, "b")
+    if len(a) != len(b):
+        raise ValueError(
+            f"a and b must have the same number of boxes (found {len(a)} and {len(b)})"
+        )
+    return _iou(a, b)
+
+
+def _as_vector(values: ArrayLike, n: int, name: str, dtype: type | None = None) -> np.ndarray:
+    array = np.asarray(values, dtype=dtype)
+    if array.shape != (n,):
+        raise ValueError(f"{name}: expected shape ({n},), found {array.shape}")
+    return array
+
+
+def _as_scores(scores: ArrayLike, n: int) -> np.ndarray:
+    array = _as_vector(scores, n, "scores", np.float64)
+    if np.isnan(array).any():
+        raise ValueError(f"scores: NaN at index {int(np.flatnonzero(np.isnan(array))[0])}")
+    return array
+
+
+def _nms_sorted(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
+    """Greedy NMS of validated arrays; keeps indices in descending score, ties by index."""
+    order = np.argsort(-scores, kind="stable")
+    keep = []
+    while order.size:
+        best, rest = order[0], order[1:]
+        keep.append(best)
+        order = rest[_iou(boxes[best], boxes[rest]) <= iou_threshold]
+    return np.asarray(keep, dtype=np.int64)
+
+
+def nms(boxes: ArrayLike, scores: ArrayLike, iou_threshold: float) -> np.ndarray:
+    """(N, 4) xyxy, (N,) scores -> (K,) int64 indices kept by greedy NMS, best score first.
+
+    A box is suppressed by a kept box when their IoU (VOC inclusive pixels) is strictly
+    greater than `iou_threshold`; equal scores are visited in index order.
+    """
+    b = as_boxes(boxes)
+    return _nms_sorted(b, _as_scores(scores, len(b)), iou_threshold)
+
+
+def batched_nms(
+    boxes: ArrayLike, scores: ArrayLike, labels: ArrayLike, iou_threshold: float
+) -> np.ndarray:
+    """(N, 4) xyxy, (N,) scores, (N,) labels -> (K,) int64 indices kept by per-label NMS.
+
+    Boxes suppress only boxes of the same label, with the rules of `nms`; the result is
+    sorted by descending score, equal scores in index order.
+    """
+    b = as_boxes(boxes)
+    s = _as_scores(scores, len(b))
+    lab = _as_vector(labels, len(b), "labels")
+    keep = [np.zeros(0, dtype=np.int64)]
+    for label in np.unique(lab):
+        idx = np.flatnonzero(lab == label)
+        keep.append(idx[_nms_sorted(b[idx], s[idx], iou_threshold)])
+    kept = np.concatenate(keep)
+    return kept[np.lexsort((kept, -s[kept]))]
+
+
+def clip_boxes(boxes: ArrayLike, width: int, height: int) -> np.ndarray:
+    """(N, 4) xyxy -> (N, 4) float64 copy clipped to [0, width - 1] x [0, height - 1]."""
+    if width < 1 or height < 1:
+        raise ValueError(f"width and height must be >= 1 (found {width} and {height})")
+    b = as_boxes(boxes)
+    upper = np.array([width - 1, height - 1, width - 1, height - 1], dtype=np.float64)
+    return np.clip(b, 0, upper)
