@@ -83,8 +83,16 @@ def test_batch_equals_single_images(bb, photos):
 
 def test_logits_match_reference_implementation(bb, photos):
     """Logits of efficientnet-lite-pytorch 0.1.0 (`from_name` + this weights file) on `coffee`."""
-    reference = {967: 10.82, 968: 7.45, 925: 6.471, 504: 6.437, 809: 5.697, 0: -0.292,
-                 500: 0.542, 999: 1.916}
+    reference = {
+        967: 10.82,
+        968: 7.45,
+        925: 6.471,
+        504: 6.437,
+        809: 5.697,
+        0: -0.292,
+        500: 0.542,
+        999: 1.916,
+    }
     logits = bb.classify(photos["coffee"])[0]
     found = {i: round(float(logits[i]), 3) for i in reference}
     assert found == pytest.approx(reference, abs=1e-2)
@@ -102,11 +110,13 @@ def test_unnormalised_input_loses_the_classes(bb, photos):
 
 def test_channel_order_matters(bb, photos):
     """Top-5 survives BGR on these photos; the likelihood of the expected classes does not."""
+
     def mean_log_p(flip: bool) -> float:
         ims = [np.ascontiguousarray(photos[n][..., ::-1]) if flip else photos[n] for n in photos]
         p = torch.softmax(torch.from_numpy(bb.classify(ims)), dim=1)
-        return float(np.mean([torch.log(p[i, list(EXPECTED[n][0])].sum())
-                              for i, n in enumerate(photos)]))
+        return float(
+            np.mean([torch.log(p[i, list(EXPECTED[n][0])].sum()) for i, n in enumerate(photos)])
+        )
 
     rgb, bgr = mean_log_p(False), mean_log_p(True)
     assert rgb > bgr + 0.2, f"mean log p(expected): RGB {rgb:.3f}, BGR {bgr:.3f}"
@@ -125,12 +135,20 @@ def _net_with_key_map(key_map) -> EfficientNetLite0:
 
 # Wrong mappings that strict loading cannot catch (the swapped tensors have the same shapes);
 # block 0 has no expand conv, so swapping its BatchNorms too does fail strict loading.
-@pytest.mark.parametrize("extra_rules", [
-    ((r"_blocks\.([1-9]\d*)\._bn0\.(.+)", r"blocks.\1.depthwise.bn.\2"),
-     (r"_blocks\.([1-9]\d*)\._bn1\.(.+)", r"blocks.\1.expand.bn.\2")),
-    ((r"_blocks\.6\._bn1\.(.+)", r"blocks.7.depthwise.bn.\1"),
-     (r"_blocks\.7\._bn1\.(.+)", r"blocks.6.depthwise.bn.\1")),
-], ids=["expand-and-depthwise-bn-swapped", "depthwise-bn-of-blocks-6-and-7-swapped"])
+@pytest.mark.parametrize(
+    "extra_rules",
+    [
+        (
+            (r"_blocks\.([1-9]\d*)\._bn0\.(.+)", r"blocks.\1.depthwise.bn.\2"),
+            (r"_blocks\.([1-9]\d*)\._bn1\.(.+)", r"blocks.\1.expand.bn.\2"),
+        ),
+        (
+            (r"_blocks\.6\._bn1\.(.+)", r"blocks.7.depthwise.bn.\1"),
+            (r"_blocks\.7\._bn1\.(.+)", r"blocks.6.depthwise.bn.\1"),
+        ),
+    ],
+    ids=["expand-and-depthwise-bn-swapped", "depthwise-bn-of-blocks-6-and-7-swapped"],
+)
 def test_wrong_key_mapping_loses_the_classes(photos, extra_rules):
     key_map = extra_rules + bbmod._KEY_MAP
     net = _net_with_key_map(key_map)
@@ -154,8 +172,12 @@ def test_feature_maps_strides_and_channels(bb, photos):
     assert x.shape == (2, 3, 240, 320) and x.dtype == torch.float32
     maps = bb.feature_maps(x)
     assert {k: tuple(v.shape) for k, v in maps.items()} == {
-        "stride2": (2, 16, 120, 160), "stride4": (2, 24, 60, 80), "stride8": (2, 40, 30, 40),
-        "stride16": (2, 112, 15, 20), "stride32": (2, 320, 8, 10)}
+        "stride2": (2, 16, 120, 160),
+        "stride4": (2, 24, 60, 80),
+        "stride8": (2, 40, 30, 40),
+        "stride16": (2, 112, 15, 20),
+        "stride32": (2, 320, 8, 10),
+    }
     assert {k: v.shape[1] for k, v in maps.items()} == bb.FEATURE_CHANNELS
     assert all(torch.isfinite(v).all() and v.dtype == torch.float32 for v in maps.values())
     odd = bb.feature_maps(bb.preprocess(photos["chelsea"][:241, :333]))  # ceil(size / stride)
@@ -194,12 +216,16 @@ def test_respects_num_threads(photos):
 _OK = np.zeros((8, 8, 3), np.uint8)
 
 
-@pytest.mark.parametrize(("image", "message"), [
-    (np.zeros((8, 8, 3), np.float32), "image 1: expected dtype uint8, found float32"),
-    (np.zeros((8, 8), np.uint8), r"image 1: expected shape \(H, W, 3\), found \(8, 8\)"),
-    (np.zeros((8, 8, 4), np.uint8), r"image 1: expected 3 channels \(RGB\), found 4"),
-    (np.zeros((0, 8, 3), np.uint8), "image 1: empty image"),
-], ids=["dtype", "ndim", "channels", "empty"])
+@pytest.mark.parametrize(
+    ("image", "message"),
+    [
+        (np.zeros((8, 8, 3), np.float32), "image 1: expected dtype uint8, found float32"),
+        (np.zeros((8, 8), np.uint8), r"image 1: expected shape \(H, W, 3\), found \(8, 8\)"),
+        (np.zeros((8, 8, 4), np.uint8), r"image 1: expected 3 channels \(RGB\), found 4"),
+        (np.zeros((0, 8, 3), np.uint8), "image 1: empty image"),
+    ],
+    ids=["dtype", "ndim", "channels", "empty"],
+)
 def test_bad_images_are_rejected(bb, image, message):
     with pytest.raises(ValueError, match=message):
         bb.classify([_OK, image])

@@ -170,3 +170,19 @@ def test_wrong_scores_and_labels():
         paired_box_iou(boxes, np.zeros((1, 4)))
     with pytest.raises(ValueError, match=r"width and height must be >= 1 \(found 0 and 5\)"):
         clip_boxes(boxes, 0, 5)
+
+
+def test_deltas_round_trip_and_match_the_rcnn_formula():
+    from wsl_gym.data.boxes import decode_deltas, encode_deltas
+
+    rng = np.random.default_rng(0)
+    ref = rng.uniform(0, 100, (50, 2))
+    ref = np.concatenate([ref, ref + rng.uniform(1, 60, (50, 2))], axis=1)
+    tgt = rng.uniform(0, 100, (50, 2))
+    tgt = np.concatenate([tgt, tgt + rng.uniform(1, 60, (50, 2))], axis=1)
+    d = encode_deltas(ref, tgt)
+    np.testing.assert_allclose(decode_deltas(ref, d), tgt, atol=1e-9)
+    # one box by hand: reference 10 px wide centred at x = 5.5 (pixels 1..10), target 20 px
+    # wide centred at 15.5 (pixels 6..25): dx = 10 / 10, dw = log 2
+    one = encode_deltas([[1, 0, 10, 9]], [[6, 0, 25, 9]])[0]
+    np.testing.assert_allclose(one, [1.0, 0.0, np.log(2.0), 0.0])

@@ -132,7 +132,8 @@ def test_box_list_matches_roi_tensor():
     gen = torch.Generator().manual_seed(3)
     features = torch.randn(3, 4, 8, 10, generator=gen, dtype=torch.float64)
     per_image = [torch.rand(n, 2, generator=gen, dtype=torch.float64) * 60 for n in (2, 0, 3)]
-    per_image = [torch.cat([b, b + 5 + 20 * torch.rand_like(b)], dim=1) for b in per_image]
+    sizes = [5 + 20 * torch.rand(len(b), 2, generator=gen, dtype=torch.float64) for b in per_image]
+    per_image = [torch.cat([b, b + size], dim=1) for b, size in zip(per_image, sizes, strict=True)]
     rois = torch.cat(
         [torch.cat([torch.full((len(b), 1), float(i)), b], 1) for i, b in enumerate(per_image)]
     )
@@ -219,12 +220,19 @@ def test_gradients_flow_to_features_not_boxes(sampling_ratio):
     assert features.grad is not None and rois.grad is None
 
 
+def _with_nan(shape: tuple[int, ...], where: tuple[int, ...]) -> torch.Tensor:
+    features = torch.zeros(shape)
+    features[where] = float("nan")
+    return features
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
         ({"features": torch.zeros(2, 6, 6)}, r"4-D \(N, C, H, W\).*found 3-D"),
         ({"features": torch.zeros(1, 2, 6, 6, dtype=torch.int64)}, "floating-point"),
         ({"features": torch.zeros(1, 2, 0, 6)}, "non-empty H x W"),
+        ({"features": _with_nan((2, 2, 6, 6), (1, 0, 3, 4))}, "finite.*image 1, channel 0"),
         ({"boxes": torch.zeros(3, 4)}, r"\(K, 5\).*found a tensor of shape \(3, 4\)"),
         ({"boxes": torch.zeros(5)}, r"\(K, 5\)"),
         ({"boxes": [torch.zeros(1, 4)]}, r"one \(Ki, 4\) tensor per image \(found 1 tensors for 2"),
@@ -242,7 +250,7 @@ def test_gradients_flow_to_features_not_boxes(sampling_ratio):
         ({"sampling_ratio": 1.5}, "sampling_ratio must be an int"),
         ({"aligned": 1}, "aligned must be a bool"),
     ],
-    ids=lambda v: None if isinstance(v, dict) else v[:24],
+    ids=lambda v: next(iter(v)) if isinstance(v, dict) else None,
 )
 def test_invalid_inputs_raise(kwargs, match):
     args = {

@@ -129,3 +129,42 @@ def test_contact_sheet_shows_every_split(tiny):
     sheet = contact_sheet(tiny, per_split=3, cell_width=80)
     assert sheet.dtype == np.uint8 and sheet.ndim == 3
     assert sheet.shape[0] >= 4 * 60
+
+
+def _shrunk(name: str):
+    """The preset with every part cut to one sequence of two frames (same code paths)."""
+    from dataclasses import replace
+
+    from wsl_gym.data.synthetic.presets import HandheldPart, SplitSpec
+
+    config = get_preset(name)
+    splits = {}
+    for split, spec in config.splits.items():
+        parts = tuple(
+            replace(p, sequences_per_class=1, frames=2) if isinstance(p, HandheldPart)
+            else replace(p, layouts=2, frames=2)
+            for p in spec.parts
+        )
+        splits[split] = SplitSpec(parts, spec.shuffle)
+    return replace(config, splits=splits, n_classes=min(config.n_classes, 5))
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_round_trips_through_disk(name, tmp_path):
+    from wsl_gym.data.images import read_image
+    from wsl_gym.data.synthetic.generate import _plan, _render
+
+    config = _shrunk(name)
+    root = make_scenario(config, tmp_path / name, seed=3, n_jobs=1, progress=False)
+    scenario = load_scenario(root)
+    assert scenario.class_names == tuple(c.name for c in world_classes(config)[0])
+    expected = [f for job in _plan(config, 3) for f in _render((config, job))]
+    loaded = [f for s in SPLITS for f in scenario.splits[s]]
+    assert len(loaded) == len(expected)
+    for got, want in zip(loaded, expected, strict=True):
+        np.testing.assert_array_equal(got.boxes, want.boxes)
+        np.testing.assert_array_equal(got.labels, want.labels)
+        np.testing.assert_array_equal(got.difficult, want.difficult)
+        image = read_image(got.image_path)
+        assert image.shape == want.image.shape
+        assert np.abs(image.astype(int) - want.image).mean() < 6  # JPEG of a noisy image

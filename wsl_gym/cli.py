@@ -39,21 +39,89 @@ def _cmd_show_scenario(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    import torch
+
     from wsl_gym._io import atomic_write_png
     from wsl_gym.data import load_scenario
     from wsl_gym.data.inspect import contact_sheet, format_stats, split_stats
     from wsl_gym.data.synthetic import make_scenario
+    from wsl_gym.features.cache import load_features, prepare_features
 
+    torch.set_num_threads(args.jobs)
     out = Path(args.out)
     root = out / "scenarios" / args.preset
     start = time.perf_counter()
     make_scenario(args.preset, root, seed=args.seed, n_jobs=args.jobs)
-    print(f"[1/2] scenario {args.preset!r} ready in {root} ({time.perf_counter() - start:.1f} s)")
+    print(f"[1/3] scenario {args.preset!r} ready in {root} ({time.perf_counter() - start:.1f} s)")
     scenario = load_scenario(root)
     print(format_stats(scenario, split_stats(scenario)))
     sheet = out / f"sheet_{args.preset}.png"
     atomic_write_png(sheet, contact_sheet(scenario))
-    print(f"[2/2] contact sheet written to {sheet}")
+    print(f"[2/3] contact sheet written to {sheet}")
+    start = time.perf_counter()
+    prepare_features(scenario)
+    feats = load_features(scenario)
+    dim = feats["labeled"].roi_features.shape[-1]
+    print(f"[3/3] features ready in {root / 'features'} ({time.perf_counter() - start:.1f} s; "
+          f"{feats['labeled'].roi_features.shape[1]} proposals x {dim} dims per image)")
+    return 0
+
+
+def _cmd_train_rpn(args: argparse.Namespace) -> int:
+    import shlex
+
+    import torch
+
+    from wsl_gym.data import load_scenario
+    from wsl_gym.data.synthetic import make_scenario
+    from wsl_gym.features.extractor import ExtractorConfig, FeatureExtractor
+    from wsl_gym.features.rpn import DEFAULT_RPN_WEIGHTS, save_rpn
+    from wsl_gym.features.rpn_training import RPNTrainingConfig, proposal_recall, train_rpn
+
+    out = args.out or DEFAULT_RPN_WEIGHTS
+    torch.set_num_threads(args.threads)
+    pretrain = load_scenario(make_scenario("pretrain", args.pretrain_dir, seed=args.seed))
+    config = RPNTrainingConfig(epochs=args.epochs, seed=args.seed)
+    extractor = FeatureExtractor(ExtractorConfig(), rpn_weights=None)
+    start = time.perf_counter()
+    head, history = train_rpn(extractor, pretrain.labeled, config=config)
+    train_seconds = time.perf_counter() - start
+    extractor.rpn = head
+    recall = {"pretrain/val": proposal_recall(extractor, pretrain.val)}
+    target = load_scenario(make_scenario("large-shift", args.eval_dir, seed=0))
+    recall["large-shift/test"] = proposal_recall(extractor, target.test)
+    record = {
+        "command": "wsl-gym " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        "seed": args.seed, "training": {**config.__dict__}, "train_seconds": train_seconds,
+        "history": history, "recall": recall,
+        "note": "trained on the synthetic pretraining classes only (preset 'pretrain', "
+                "labeled split); recall is over non-difficult boxes",
+    }
+    save_rpn(head, out, record)
+    for name, r in recall.items():
+        print(f"{name}: recall@0.5 {r['recall@0.5']:.3f}  recall@0.7 {r['recall@0.7']:.3f}  "
+              f"({r['boxes']} boxes, {r['proposals_per_image']:.0f} proposals/image)")
+    print(f"RPN head written to {out} (+ .json record), trained in {train_seconds:.0f} s")
+    return 0
+
+
+def _cmd_prepare(args: argparse.Namespace) -> int:
+    import torch
+
+    from wsl_gym.data import load_scenario
+    from wsl_gym.features.cache import load_features, prepare_features
+
+    torch.set_num_threads(args.threads)
+    scenario = load_scenario(args.scenario_dir)
+    start = time.perf_counter()
+    root = prepare_features(scenario)
+    seconds = time.perf_counter() - start
+    start = time.perf_counter()
+    feats = load_features(scenario)
+    load_seconds = time.perf_counter() - start
+    sizes = ", ".join(f"{s} {len(f)}" for s, f in feats.items())
+    print(f"features of {scenario.name!r} ready in {root} ({sizes} frames; "
+          f"prepared in {seconds:.1f} s, loaded in {load_seconds:.2f} s)")
     return 0
 
 
@@ -98,10 +166,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_show_scenario)
 
     p = sub.add_parser(
+        "train-rpn",
+        help="train the class-agnostic RPN on pretraining classes",
+        description="Train the RPN head on the 'pretrain' preset (classes disjoint from the "
+        "targets) and report proposal recall on its val split and on the large-shift test split.",
+    )
+    p.add_argument("--pretrain-dir", type=Path, default=DEFAULT_SCENARIO_DIR / "pretrain")
+    p.add_argument("--eval-dir", type=Path, default=DEFAULT_SCENARIO_DIR / "large-shift")
+    p.add_argument("--epochs", type=int, default=10, help="training epochs (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the scenes and the training")
+    p.add_argument("--threads", type=int, default=jobs_default, help="torch threads")
+    p.add_argument("--out", type=Path, default=None,
+                   help="weights file (default: the one shipped in the package)")
+    p.set_defaults(func=_cmd_train_rpn)
+
+    p = sub.add_parser(
+        "prepare",
+        help="compute the feature cache of a scenario",
+        description="Extract proposals and RoI features of every frame of the four splits "
+        "into SCENARIO_DIR/features (resumable; recomputed when images, config or weights "
+        "change).",
+    )
+    p.add_argument("scenario_dir", type=Path, help="scenario directory (VOC layout)")
+    p.add_argument("--threads", type=int, default=jobs_default, help="torch threads")
+    p.set_defaults(func=_cmd_prepare)
+
+    p = sub.add_parser(
         "demo",
         help="the main job on the built-in synthetic scenario",
         description="Make the default scenario (cached), draw its contact "
-        "sheet and print its statistics.",
+        "sheet, print its statistics and prepare its feature cache.",
     )
     p.add_argument("--preset", default="large-shift", help="scenario preset (default large-shift)")
     p.add_argument("--seed", type=int, default=0, help="rendering seed")

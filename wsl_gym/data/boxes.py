@@ -119,3 +119,31 @@ def clip_boxes(boxes: ArrayLike, width: int, height: int) -> np.ndarray:
     b = as_boxes(boxes)
     upper = np.array([width - 1, height - 1, width - 1, height - 1], dtype=np.float64)
     return np.clip(b, 0, upper)
+
+
+_MAX_LOG_SCALE = float(np.log(1000.0 / 16))
+
+
+def _centres(b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    w = b[:, 2] - b[:, 0] + 1
+    h = b[:, 3] - b[:, 1] + 1
+    return b[:, 0] + 0.5 * w, b[:, 1] + 0.5 * h, w, h
+
+
+def encode_deltas(boxes: ArrayLike, targets: ArrayLike) -> np.ndarray:
+    """(N, 4) reference boxes and (N, 4) targets -> (N, 4) R-CNN deltas (dx, dy, dw, dh):
+    centre offsets in units of the reference size and log size ratios (VOC inclusive)."""
+    cx, cy, w, h = _centres(as_boxes(boxes))
+    tx, ty, tw, th = _centres(as_boxes(targets, "targets"))
+    return np.stack([(tx - cx) / w, (ty - cy) / h, np.log(tw / w), np.log(th / h)], axis=1)
+
+
+def decode_deltas(boxes: ArrayLike, deltas: ArrayLike) -> np.ndarray:
+    """Inverse of `encode_deltas`: apply (N, 4) deltas to (N, 4) reference boxes; the log
+    size ratios are clamped at log(1000 / 16) as in Faster R-CNN."""
+    cx, cy, w, h = _centres(as_boxes(boxes))
+    d = as_boxes(deltas, "deltas")
+    pcx, pcy = cx + d[:, 0] * w, cy + d[:, 1] * h
+    pw = w * np.exp(np.minimum(d[:, 2], _MAX_LOG_SCALE))
+    ph = h * np.exp(np.minimum(d[:, 3], _MAX_LOG_SCALE))
+    return np.stack([pcx - 0.5 * pw, pcy - 0.5 * ph, pcx + 0.5 * pw - 1, pcy + 0.5 * ph - 1], 1)

@@ -46,8 +46,9 @@ CLASSIFY_SIZE = 224
 class _Conv(nn.Module):
     """Conv (no bias) with TF "SAME" padding, then BatchNorm, then ReLU6 unless `act` is False."""
 
-    def __init__(self, c_in: int, c_out: int, k: int, stride: int = 1, groups: int = 1,
-                 act: bool = True) -> None:
+    def __init__(
+        self, c_in: int, c_out: int, k: int, stride: int = 1, groups: int = 1, act: bool = True
+    ) -> None:
         super().__init__()
         self.k, self.stride = k, stride
         # Stride 1 with an odd kernel: SAME padding is symmetric, torch does it natively.
@@ -91,8 +92,13 @@ class EfficientNetLite0(nn.Module):
     """
 
     #: Channels of the maps returned by `feature_maps`, by key; the key names the stride.
-    FEATURE_CHANNELS = {"stride2": 16, "stride4": 24, "stride8": 40, "stride16": 112,
-                        "stride32": 320}
+    FEATURE_CHANNELS = {
+        "stride2": 16,
+        "stride4": 24,
+        "stride8": 40,
+        "stride16": 112,
+        "stride32": 320,
+    }
 
     def __init__(self, *, dropout: float = 0.2) -> None:
         super().__init__()
@@ -129,8 +135,9 @@ class EfficientNetLite0(nn.Module):
         x = self.head(x).mean(dim=(2, 3))
         return self.fc(self.dropout(x))
 
-    def preprocess(self, images: np.ndarray | Sequence[np.ndarray],
-                   size: tuple[int, int] | None = None) -> torch.Tensor:
+    def preprocess(
+        self, images: np.ndarray | Sequence[np.ndarray], size: tuple[int, int] | None = None
+    ) -> torch.Tensor:
         """uint8 RGB images (H, W, 3) -> normalised batch (N, 3, H, W) float32, (x - 127) / 128.
 
         `size` = (height, width) resizes every image (cv2 INTER_AREA when shrinking, INTER_LINEAR
@@ -144,15 +151,16 @@ class EfficientNetLite0(nn.Module):
             if len(shapes) > 1:
                 raise ValueError(f"images differ in size ({sorted(shapes)}); pass size=(h, w)")
         else:
-            h, w = size
-            images = [im if im.shape[:2] == (h, w) else cv2.resize(
-                im, (w, h), interpolation=cv2.INTER_AREA if h * w < im.shape[0] * im.shape[1]
-                else cv2.INTER_LINEAR) for im in images]
+            images = [_resize(im, *size) for im in images]
         batch = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float()
-        return batch
+        return (batch - MEAN) / STD
 
     def classify(self, images: np.ndarray | Sequence[np.ndarray]) -> np.ndarray:
-        """ImageNet logits (N, 1000) float32 of uint8 RGB images, each resized to 224 x 224."""
+        """ImageNet logits (N, 1000) float32 of uint8 RGB images.
+
+        Each image is resized to 224 x 224 as a whole (no crop, aspect ratio not kept) with
+        cv2 INTER_AREA (INTER_LINEAR when enlarging), then normalised as (x - 127) / 128.
+        """
         x = self.preprocess(images, (CLASSIFY_SIZE, CLASSIFY_SIZE))
         with torch.inference_mode():
             return self(x.to(self.fc.weight.device)).float().cpu().numpy()
@@ -181,12 +189,22 @@ class EfficientNetLite0(nn.Module):
         return out
 
 
+def _resize(image: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Resize to (h, w): INTER_AREA when shrinking, INTER_LINEAR when enlarging."""
+    if image.shape[:2] == (h, w):
+        return image
+    shrink = h * w < image.shape[0] * image.shape[1]
+    return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
 def _check_images(images: np.ndarray | Sequence[np.ndarray]) -> list[np.ndarray]:
     """Validate one (H, W, 3) uint8 image, an (N, H, W, 3) array or a sequence of images."""
     if isinstance(images, np.ndarray):
         if images.ndim not in (3, 4):
-            raise ValueError(f"expected an (H, W, 3) image or an (N, H, W, 3) batch, found "
-                             f"an array of shape {images.shape}")
+            raise ValueError(
+                f"expected an (H, W, 3) image or an (N, H, W, 3) batch, found "
+                f"an array of shape {images.shape}"
+            )
         images = [images] if images.ndim == 3 else list(images)
     if isinstance(images, (str, bytes)) or not isinstance(images, Sequence):
         raise TypeError(f"expected an image array or a sequence of them, found {type(images)}")
@@ -198,8 +216,9 @@ def _check_images(images: np.ndarray | Sequence[np.ndarray]) -> list[np.ndarray]
         if im.dtype != np.uint8:
             raise ValueError(f"image {i}: expected dtype uint8, found {im.dtype}")
         if im.ndim != 3:
-            raise ValueError(f"image {i}: expected shape (H, W, 3), found {im.shape} "
-                             f"({im.ndim} dimensions)")
+            raise ValueError(
+                f"image {i}: expected shape (H, W, 3), found {im.shape} ({im.ndim} dimensions)"
+            )
         if im.shape[2] != 3:
             raise ValueError(f"image {i}: expected 3 channels (RGB), found {im.shape[2]}")
         if im.shape[0] == 0 or im.shape[1] == 0:
@@ -228,8 +247,8 @@ def convert_state_dict(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor
     out = {}
     for key, value in state.items():
         for pattern, repl in _KEY_MAP:
-            if re.fullmatch(pattern, key):
-                out[re.sub(pattern, repl, key)] = value
+            if match := re.fullmatch(pattern, key):
+                out[match.expand(repl)] = value
                 break
         else:
             raise KeyError(f"unexpected key {key!r} in the EfficientNet-Lite0 weights")

@@ -16,7 +16,8 @@ The sampling is separable, so a RoI's output is ``Wy @ F @ Wx.T`` with ``Wy: (ph
 the grid size). That turns the work into one GEMM and one batched GEMM per image, instead of
 gathering ``4 * ph * pw * grid**2`` values per RoI and channel, and gives the same numbers up to
 floating-point summation order. Gradients flow to ``features`` (not to ``boxes``, as in
-torchvision).
+torchvision). Unlike torchvision, non-finite feature values are refused with a ValueError (the
+dense weights would spread them to every RoI of their image and channel).
 """
 
 from __future__ import annotations
@@ -165,6 +166,14 @@ def _check_features(features: object) -> None:
     if features.shape[2] == 0 or features.shape[3] == 0:
         raise ValueError(
             f"features must have a non-empty H x W map (found shape {tuple(features.shape)})"
+        )
+    # The dense weight matrices multiply every pixel (0 * NaN = NaN), so a non-finite value
+    # would spread to every RoI of its image and channel: refuse it instead.
+    finite = torch.isfinite(features).flatten(2).all(dim=2)
+    if not bool(finite.all()):
+        image, channel = (int(i) for i in (~finite).nonzero()[0])
+        raise ValueError(
+            f"features must be finite (found NaN or inf in image {image}, channel {channel})"
         )
 
 

@@ -1,0 +1,220 @@
+"""The frozen first stage of the detector: backbone + class-agnostic RPN + RoIAlign.
+
+`FeatureExtractor.extract` turns images (arrays, in memory: CIV feeds it stitched images)
+into, per image, 300 proposals with their objectness, one pooled feature vector per
+proposal, an image-level feature (global average of the stride-32 map) and the feature
+vectors of any extra boxes given (ground-truth boxes, pasted boxes). Images are resized so
+that their height is ``input_height`` (the RPN's anchors are in those pixels); all boxes in
+and out are in the original image's pixels, VOC inclusive convention.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from wsl_gym.features.backbone import EfficientNetLite0, load_backbone
+from wsl_gym.features.roi_align import roi_align
+from wsl_gym.features.rpn import (
+    DEFAULT_RPN_WEIGHTS,
+    RPNHead,
+    fuse_maps,
+    grid_anchors,
+    load_rpn,
+    proposals,
+)
+
+
+@dataclass(frozen=True)
+class ExtractorConfig:
+    """How features are computed. ``roi_maps``: (backbone map, RoIAlign output side) pairs
+    whose pooled cells are concatenated into a RoI's feature vector."""
+
+    backbone: str = "efficientnet_lite0"
+    input_height: int = 240
+    roi_maps: tuple[tuple[str, int], ...] = (("stride16", 3), ("stride32", 1))
+    sampling_ratio: int = 2
+    image_map: str = "stride32"
+    batch_size: int = 8
+
+
+@dataclass(frozen=True)
+class ImageFeatures:
+    """What the detector needs of one image.
+
+    boxes: (P, 4) float32 proposals, descending objectness; objectness: (P,) float32 in
+    [0, 1]; roi_features: (P, D) float32; image_feature: (F,) float32; extra_features:
+    (E, D) float32, one row per extra box given to `FeatureExtractor.extract`.
+    """
+
+    boxes: np.ndarray
+    objectness: np.ndarray
+    roi_features: np.ndarray
+    image_feature: np.ndarray
+    extra_features: np.ndarray
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def to_input_boxes(boxes: np.ndarray, scale: float) -> np.ndarray:
+    """Inclusive-pixel boxes of an image -> those of the image resized by ``scale``."""
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    return np.concatenate([b[:, :2] * scale, (b[:, 2:] + 1) * scale - 1], axis=1)
+
+
+def from_input_boxes(boxes: np.ndarray, scale: float) -> np.ndarray:
+    """Inverse of `to_input_boxes`."""
+    return to_input_boxes(boxes, 1.0 / scale)
+
+
+class FeatureExtractor:
+    """Frozen backbone + RPN + RoIAlign; see the module docstring.
+
+    ``rpn_weights=None`` builds an extractor without proposals (`backbone_maps` only, as
+    used to train the RPN itself).
+    """
+
+    def __init__(
+        self, config: ExtractorConfig = ExtractorConfig(),
+        rpn_weights: str | Path | None = DEFAULT_RPN_WEIGHTS,
+    ) -> None:
+        self.config = config
+        self.backbone: EfficientNetLite0 = load_backbone(config.backbone)
+        self.rpn: RPNHead | None = None if rpn_weights is None else load_rpn(rpn_weights)
+        self.rpn_weights = None if rpn_weights is None else Path(rpn_weights)
+        self._anchors: dict[tuple[int, int], np.ndarray] = {}
+
+    @property
+    def feature_dim(self) -> int:
+        """Length D of a RoI feature vector."""
+        ch = EfficientNetLite0.FEATURE_CHANNELS
+        return sum(ch[name] * side * side for name, side in self.config.roi_maps)
+
+    @property
+    def num_proposals(self) -> int:
+        """Most proposals kept per image (the RPN's ``post_nms_top_n``)."""
+        if self.rpn is None:
+            raise RuntimeError("this FeatureExtractor was built without RPN weights")
+        return self.rpn.config.post_nms_top_n
+
+    def fingerprint(self) -> dict:
+        """What the features depend on: the config and the hashes of both weight files."""
+        return {
+            "config": asdict(self.config),
+            "backbone_sha256": self.backbone.weights_sha256,
+            "rpn_sha256": None if self.rpn_weights is None else file_sha256(self.rpn_weights),
+        }
+
+    def input_scale(self, image: np.ndarray) -> float:
+        """Factor by which ``image`` is resized before the backbone."""
+        return self.config.input_height / image.shape[0]
+
+    def backbone_maps(self, images: Sequence[np.ndarray]) -> tuple[dict[str, torch.Tensor], float]:
+        """Backbone maps of same-size uint8 RGB images, and their resize factor."""
+        shapes = {im.shape for im in images}
+        if len(shapes) != 1:
+            raise ValueError(f"backbone_maps needs images of one size, found {sorted(shapes)}")
+        h, w = images[0].shape[:2]
+        scale = self.config.input_height / h
+        size = (self.config.input_height, max(1, int(round(w * scale))))
+        x = self.backbone.preprocess(list(images), None if scale == 1.0 else size)
+        return self.backbone.feature_maps(x), scale
+
+    def extract(
+        self, images: np.ndarray | Sequence[np.ndarray],
+        extra_boxes: Sequence[np.ndarray | None] | None = None,
+    ) -> list[ImageFeatures]:
+        """Features of uint8 RGB images (H, W, 3); ``extra_boxes[i]`` (E_i, 4) are boxes of
+        image i to pool as well. Images are batched by size, ``batch_size`` at a time."""
+        if self.rpn is None:
+            raise RuntimeError("this FeatureExtractor was built without RPN weights")
+        if isinstance(images, np.ndarray) and images.ndim == 3:
+            images = [images]
+        images = list(images)
+        extra = list(extra_boxes) if extra_boxes is not None else [None] * len(images)
+        if len(extra) != len(images):
+            raise ValueError(f"extra_boxes must have one entry per image "
+                             f"(found {len(extra)} for {len(images)} images)")
+        results: list[ImageFeatures | None] = [None] * len(images)
+        start = 0
+        while start < len(images):
+            stop = start + 1
+            while (stop < len(images) and stop - start < self.config.batch_size
+                   and images[stop].shape == images[start].shape):
+                stop += 1
+            batch = self._extract_batch(images[start:stop], extra[start:stop], start)
+            results[start:stop] = batch
+            start = stop
+        return results  # type: ignore[return-value]
+
+    def _extract_batch(
+        self, images: list[np.ndarray], extra: list[np.ndarray | None], first: int
+    ) -> list[ImageFeatures]:
+        for k, im in enumerate(images):
+            if not isinstance(im, np.ndarray) or im.dtype != np.uint8 or im.ndim != 3 \
+                    or im.shape[2] != 3 or min(im.shape[:2]) == 0:
+                found = (f"{im.dtype} {im.shape}" if isinstance(im, np.ndarray)
+                         else type(im).__name__)
+                raise ValueError(f"image {first + k}: expected uint8 RGB (H, W, 3) with "
+                                 f"H, W > 0, found {found}")
+        maps, scale = self.backbone_maps(images)
+        w = images[0].shape[1]
+        with torch.inference_mode():
+            fused = fuse_maps(maps, self.rpn.config.maps)
+            logits, deltas = self.rpn(fused)
+        grid = tuple(fused.shape[-2:])
+        if grid not in self._anchors:
+            self._anchors[grid] = grid_anchors(grid[0], grid[1], self.rpn.config)
+        anchors = self._anchors[grid]
+        in_h, in_w = self.config.input_height, max(1, int(round(w * scale)))
+        per_image = []
+        for i in range(len(images)):
+            boxes, obj = proposals(logits[i].numpy(), deltas[i].numpy(), anchors, in_w, in_h,
+                                   self.rpn.config)
+            extra_i = np.zeros((0, 4)) if extra[i] is None else np.asarray(extra[i], np.float64)
+            if extra_i.ndim != 2 or extra_i.shape[1] != 4 or not np.isfinite(extra_i).all():
+                raise ValueError(f"extra_boxes[{first + i}]: expected finite (E, 4) boxes, "
+                                 f"found shape {extra_i.shape}")
+            per_image.append((boxes, obj, to_input_boxes(extra_i, scale)))
+        pooled = self._pool(maps, [np.concatenate([b, e]) for b, _, e in per_image])
+        image_features = maps[self.config.image_map].float().mean(dim=(2, 3)).numpy()
+        out = []
+        for i, (boxes, obj, _) in enumerate(per_image):
+            feats = pooled[i]
+            out.append(ImageFeatures(
+                boxes=from_input_boxes(boxes, scale).astype(np.float32),
+                objectness=obj,
+                roi_features=feats[: len(boxes)],
+                image_feature=image_features[i].astype(np.float32),
+                extra_features=feats[len(boxes):],
+            ))
+        return out
+
+    def _pool(self, maps: dict[str, torch.Tensor], boxes: list[np.ndarray]) -> list[np.ndarray]:
+        """RoI feature vectors (K_i, D) float32 of inclusive-pixel boxes in input pixels."""
+        rois = [torch.from_numpy(np.concatenate([b[:, :2], b[:, 2:] + 1], 1)).float()
+                for b in boxes]
+        parts = []
+        with torch.inference_mode():
+            for name, side in self.config.roi_maps:
+                fmap = maps[name].float()
+                stride = int(name.removeprefix("stride"))
+                pooled = roi_align(fmap, rois, side, 1.0 / stride,
+                                   sampling_ratio=self.config.sampling_ratio, aligned=True)
+                parts.append(pooled.flatten(1))
+            flat = torch.cat(parts, dim=1).numpy().astype(np.float32)
+        counts = np.cumsum([0] + [len(b) for b in boxes])
+        return [flat[counts[i]:counts[i + 1]] for i in range(len(boxes))]
+
