@@ -147,6 +147,13 @@ class FeatureExtractor:
         if len(extra) != len(images):
             raise ValueError(f"extra_boxes must have one entry per image "
                              f"(found {len(extra)} for {len(images)} images)")
+        for k, im in enumerate(images):
+            if not isinstance(im, np.ndarray) or im.dtype != np.uint8 or im.ndim != 3 \
+                    or im.shape[2] != 3 or min(im.shape[:2]) == 0:
+                found = (f"{im.dtype} {im.shape}" if isinstance(im, np.ndarray)
+                         else type(im).__name__)
+                raise ValueError(f"image {k}: expected uint8 RGB (H, W, 3) with "
+                                 f"H, W > 0, found {found}")
         results: list[ImageFeatures | None] = [None] * len(images)
         start = 0
         while start < len(images):
@@ -162,13 +169,6 @@ class FeatureExtractor:
     def _extract_batch(
         self, images: list[np.ndarray], extra: list[np.ndarray | None], first: int
     ) -> list[ImageFeatures]:
-        for k, im in enumerate(images):
-            if not isinstance(im, np.ndarray) or im.dtype != np.uint8 or im.ndim != 3 \
-                    or im.shape[2] != 3 or min(im.shape[:2]) == 0:
-                found = (f"{im.dtype} {im.shape}" if isinstance(im, np.ndarray)
-                         else type(im).__name__)
-                raise ValueError(f"image {first + k}: expected uint8 RGB (H, W, 3) with "
-                                 f"H, W > 0, found {found}")
         maps, scale = self.backbone_maps(images)
         w = images[0].shape[1]
         with torch.inference_mode():

@@ -9,6 +9,7 @@ same preset and seed returns at once when the files are intact.
 from __future__ import annotations
 
 import json
+import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass
@@ -220,7 +221,10 @@ def make_scenario(
         if n_jobs <= 1:
             results = map(_render, tasks)
         else:
-            results = stack.enter_context(ProcessPoolExecutor(n_jobs)).map(_render, tasks)
+            # spawn, not fork: forking a process whose torch/OpenMP threads are running
+            # can deadlock the workers
+            pool = ProcessPoolExecutor(n_jobs, mp_context=multiprocessing.get_context("spawn"))
+            results = stack.enter_context(pool).map(_render, tasks)
         for job, frames in zip(jobs, results, strict=True):
             for index, frame in enumerate(frames):
                 counters[job.split] += 1
