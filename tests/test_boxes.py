@@ -186,3 +186,13 @@ def test_deltas_round_trip_and_match_the_rcnn_formula():
     # wide centred at 15.5 (pixels 6..25): dx = 10 / 10, dw = log 2
     one = encode_deltas([[1, 0, 10, 9]], [[6, 0, 25, 9]])[0]
     np.testing.assert_allclose(one, [1.0, 0.0, np.log(2.0), 0.0])
+
+
+def test_nms_max_output_is_a_prefix_of_the_full_result():
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(0, 80, (300, 2))
+    boxes = np.concatenate([xy, xy + rng.uniform(2, 30, (300, 2))], axis=1)
+    scores = rng.uniform(size=300)
+    full = nms(boxes, scores, 0.5)
+    for k in (0, 1, 7, len(full), len(full) + 5):
+        np.testing.assert_array_equal(nms(boxes, scores, 0.5, max_output=k), full[:k])

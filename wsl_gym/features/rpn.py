@@ -123,7 +123,7 @@ def proposals(
     keep = ((boxes[:, 2] - boxes[:, 0] + 1) >= config.min_size) & (
         (boxes[:, 3] - boxes[:, 1] + 1) >= config.min_size)
     boxes, scores = boxes[keep], scores[keep]
-    kept = nms(boxes, scores, config.nms_threshold)[: config.post_nms_top_n]
+    kept = nms(boxes, scores, config.nms_threshold, max_output=config.post_nms_top_n)
     return boxes[kept].astype(np.float32), scores[kept].astype(np.float32)
 
 
