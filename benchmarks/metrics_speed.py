@@ -93,7 +93,8 @@ def reference_ap(detections: list[dict], annotations: list[dict], label: int) ->
     tp, fp = np.cumsum(tp), np.cumsum(fp)
     recall = tp / n_positives
     precision = tp / np.maximum(tp + fp, np.finfo(np.float64).eps)
-    return sum(precision[recall >= t / 10].max(initial=0.0) for t in range(11)) / 11
+    points = np.arange(0.0, 1.1, 0.1)  # as py-faster-rcnn voc_eval (the devkit's 0:0.1:1)
+    return sum(precision[recall >= t].max(initial=0.0) for t in points) / 11
 
 
 def main() -> None:

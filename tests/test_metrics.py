@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from reference import iou_loop
 
 from wsl_gym.data.boxes import box_iou
 from wsl_gym.metrics import DetectionMetrics, evaluate_detections
@@ -15,14 +16,6 @@ N_CASES = 300
 
 
 # --- (a) brute force ------------------------------------------------------------------
-
-
-def iou_loop(a: list[float], b: list[float]) -> float:
-    iw = max(min(a[2], b[2]) - max(a[0], b[0]) + 1, 0)
-    ih = max(min(a[3], b[3]) - max(a[1], b[1]) + 1, 0)
-    inter = iw * ih
-    union = (a[2] - a[0] + 1) * (a[3] - a[1] + 1) + (b[2] - b[0] + 1) * (b[3] - b[1] + 1) - inter
-    return inter / union if union > 0 else 0.0
 
 
 def brute_force_ap(detections, annotations, iou_threshold, use_07_metric) -> dict[int, float]:

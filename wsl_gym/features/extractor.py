@@ -79,6 +79,48 @@ def from_input_boxes(boxes: np.ndarray, scale: float) -> np.ndarray:
     return to_input_boxes(boxes, 1.0 / scale)
 
 
+def check_extract_inputs(
+    images: np.ndarray | Sequence[np.ndarray], extra_boxes: Sequence[np.ndarray | None] | None
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Validate `extract`'s arguments: a list of uint8 RGB (H, W, 3) images with H, W > 0
+    (or one such array) and one (E_i, 4) finite box array or None per image. Returns the
+    images and the extra boxes as (E_i, 4) float64 arrays."""
+    if isinstance(images, np.ndarray) and images.ndim == 3:
+        images = [images]
+    images = list(images)
+    extra = [None] * len(images) if extra_boxes is None else list(extra_boxes)
+    if len(extra) != len(images):
+        raise ValueError(f"extra_boxes must have one entry per image "
+                         f"(found {len(extra)} for {len(images)} images)")
+    boxes = []
+    for i, (im, e) in enumerate(zip(images, extra, strict=True)):
+        if not isinstance(im, np.ndarray) or im.dtype != np.uint8 or im.ndim != 3 \
+                or im.shape[2] != 3 or min(im.shape[:2]) == 0:
+            found = f"{im.dtype} {im.shape}" if isinstance(im, np.ndarray) else type(im).__name__
+            raise ValueError(f"image {i}: expected uint8 RGB (H, W, 3) with H, W > 0, "
+                             f"found {found}")
+        b = np.zeros((0, 4)) if e is None else np.asarray(e, np.float64)
+        if b.ndim != 2 or b.shape[1] != 4 or not np.isfinite(b).all():
+            raise ValueError(f"extra_boxes[{i}]: expected finite (E, 4) boxes, "
+                             f"found shape {b.shape}")
+        boxes.append(b)
+    return images, boxes
+
+
+def same_size_batches(images: Sequence[np.ndarray], batch_size: int) -> list[tuple[int, int]]:
+    """(start, stop) runs of consecutive same-size images, at most ``batch_size`` long, so
+    that a batch never needs padding and features never depend on the neighbours."""
+    runs, start = [], 0
+    while start < len(images):
+        stop = start + 1
+        while (stop < len(images) and stop - start < batch_size
+               and images[stop].shape == images[start].shape):
+            stop += 1
+        runs.append((start, stop))
+        start = stop
+    return runs
+
+
 class FeatureExtractor:
     """Frozen backbone + RPN + RoIAlign; see the module docstring.
 
@@ -140,34 +182,14 @@ class FeatureExtractor:
         image i to pool as well. Images are batched by size, ``batch_size`` at a time."""
         if self.rpn is None:
             raise RuntimeError("this FeatureExtractor was built without RPN weights")
-        if isinstance(images, np.ndarray) and images.ndim == 3:
-            images = [images]
-        images = list(images)
-        extra = list(extra_boxes) if extra_boxes is not None else [None] * len(images)
-        if len(extra) != len(images):
-            raise ValueError(f"extra_boxes must have one entry per image "
-                             f"(found {len(extra)} for {len(images)} images)")
-        for k, im in enumerate(images):
-            if not isinstance(im, np.ndarray) or im.dtype != np.uint8 or im.ndim != 3 \
-                    or im.shape[2] != 3 or min(im.shape[:2]) == 0:
-                found = (f"{im.dtype} {im.shape}" if isinstance(im, np.ndarray)
-                         else type(im).__name__)
-                raise ValueError(f"image {k}: expected uint8 RGB (H, W, 3) with "
-                                 f"H, W > 0, found {found}")
-        results: list[ImageFeatures | None] = [None] * len(images)
-        start = 0
-        while start < len(images):
-            stop = start + 1
-            while (stop < len(images) and stop - start < self.config.batch_size
-                   and images[stop].shape == images[start].shape):
-                stop += 1
-            batch = self._extract_batch(images[start:stop], extra[start:stop], start)
-            results[start:stop] = batch
-            start = stop
-        return results  # type: ignore[return-value]
+        images, extra = check_extract_inputs(images, extra_boxes)
+        results: list[ImageFeatures] = []
+        for start, stop in same_size_batches(images, self.config.batch_size):
+            results += self._extract_batch(images[start:stop], extra[start:stop])
+        return results
 
     def _extract_batch(
-        self, images: list[np.ndarray], extra: list[np.ndarray | None], first: int
+        self, images: list[np.ndarray], extra: list[np.ndarray]
     ) -> list[ImageFeatures]:
         maps, scale = self.backbone_maps(images)
         w = images[0].shape[1]
@@ -183,11 +205,7 @@ class FeatureExtractor:
         for i in range(len(images)):
             boxes, obj = proposals(logits[i].numpy(), deltas[i].numpy(), anchors, in_w, in_h,
                                    self.rpn.config)
-            extra_i = np.zeros((0, 4)) if extra[i] is None else np.asarray(extra[i], np.float64)
-            if extra_i.ndim != 2 or extra_i.shape[1] != 4 or not np.isfinite(extra_i).all():
-                raise ValueError(f"extra_boxes[{first + i}]: expected finite (E, 4) boxes, "
-                                 f"found shape {extra_i.shape}")
-            per_image.append((boxes, obj, to_input_boxes(extra_i, scale)))
+            per_image.append((boxes, obj, to_input_boxes(extra[i], scale)))
         pooled = self._pool(maps, [np.concatenate([b, e]) for b, _, e in per_image])
         image_features = maps[self.config.image_map].float().mean(dim=(2, 3)).numpy()
         out = []

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from wsl_gym.features.extractor import ImageFeatures
+from wsl_gym.features.extractor import ImageFeatures, check_extract_inputs, same_size_batches
 
 INSTALL_HINT = "install the [maskrcnn] extra: pip install 'wsl-gym[maskrcnn]'"
 IMAGE_MAPS = {"pool": 256, "c5": 2048}
@@ -145,26 +145,6 @@ def load_weights(model: torch.nn.Module, path: Path) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def _check_inputs(images: list, extra: list) -> list[np.ndarray]:
-    """Validate images and extra boxes; returns the extra boxes as (E_i, 4) float64."""
-    if len(extra) != len(images):
-        raise ValueError(f"extra_boxes must have one entry per image "
-                         f"(found {len(extra)} for {len(images)} images)")
-    boxes = []
-    for i, (im, e) in enumerate(zip(images, extra, strict=True)):
-        if not isinstance(im, np.ndarray) or im.dtype != np.uint8 or im.ndim != 3 \
-                or im.shape[2] != 3 or min(im.shape[:2]) == 0:
-            found = f"{im.dtype} {im.shape}" if isinstance(im, np.ndarray) else type(im).__name__
-            raise ValueError(f"image {i}: expected uint8 RGB (H, W, 3) with H, W > 0, "
-                             f"found {found}")
-        b = np.zeros((0, 4)) if e is None else np.asarray(e, np.float64)
-        if b.ndim != 2 or b.shape[1] != 4 or not np.isfinite(b).all():
-            raise ValueError(f"extra_boxes[{i}]: expected finite (E, 4) boxes, "
-                             f"found shape {b.shape}")
-        boxes.append(b)
-    return boxes
-
-
 class MaskRCNNExtractor:
     """Frozen Mask R-CNN R50-FPN backbone + RPN + box head; see the module docstring.
 
@@ -210,20 +190,10 @@ class MaskRCNNExtractor:
         """Features of uint8 RGB images (H, W, 3); ``extra_boxes[i]`` (E_i, 4) are boxes of
         image i to pool as well. Consecutive images of one size are batched, ``batch_size``
         at a time (so padding never depends on the neighbours)."""
-        if isinstance(images, np.ndarray) and images.ndim == 3:
-            images = [images]
-        images = list(images)
-        extra = list(extra_boxes) if extra_boxes is not None else [None] * len(images)
-        boxes = _check_inputs(images, extra)
+        images, boxes = check_extract_inputs(images, extra_boxes)
         results: list[ImageFeatures] = []
-        start = 0
-        while start < len(images):
-            stop = start + 1
-            while (stop < len(images) and stop - start < self.config.batch_size
-                   and images[stop].shape == images[start].shape):
-                stop += 1
+        for start, stop in same_size_batches(images, self.config.batch_size):
             results += self._extract_batch(images[start:stop], boxes[start:stop])
-            start = stop
         return results
 
     def _extract_batch(self, images: list[np.ndarray],
