@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import sys
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass
@@ -157,6 +158,13 @@ def _render(args: tuple[WorldConfig, _Job]) -> list[RenderedFrame]:
     )
 
 
+def _worker_context() -> multiprocessing.context.BaseContext:
+    """Fork (works from any script) unless torch is loaded: forking a process whose
+    OpenMP threads have run can deadlock the children, so then spawn (which needs the
+    caller's script to have an ``if __name__ == "__main__"`` guard)."""
+    return multiprocessing.get_context("spawn" if "torch" in sys.modules else "fork")
+
+
 def _generator_record(config: WorldConfig, seed: int) -> dict:
     """What identifies a generated scenario: version, preset, seed and the full config."""
     return json.loads(
@@ -221,9 +229,7 @@ def make_scenario(
         if n_jobs <= 1:
             results = map(_render, tasks)
         else:
-            # spawn, not fork: forking a process whose torch/OpenMP threads are running
-            # can deadlock the workers
-            pool = ProcessPoolExecutor(n_jobs, mp_context=multiprocessing.get_context("spawn"))
+            pool = ProcessPoolExecutor(n_jobs, mp_context=_worker_context())
             results = stack.enter_context(pool).map(_render, tasks)
         for job, frames in zip(jobs, results, strict=True):
             for index, frame in enumerate(frames):
