@@ -15,7 +15,9 @@ table-top domain is from the handheld one. Presets are named configs:
 
 ``shift`` in [0, 1] moves the table-top splits' object scale, camera elevation and
 lighting from the handheld domain's values (0) to the table-top values (1); the table,
-its clutter and the co-occurring objects change at every value.
+its clutter and the co-occurring objects change at every value. The default, 0.5, is
+the paper's regime: a model trained on handheld frames is precise on the table top but
+misses most objects. At 1.0 it barely transfers (see the README for the measurements).
 """
 
 from __future__ import annotations
@@ -72,7 +74,7 @@ class WorldConfig:
     n_classes: int = 12
     class_set: str = "target"
     class_seed: int = 0
-    shift: float = 1.0
+    shift: float = 0.5
     handheld_size: tuple[float, float] = (0.15, 0.4)
     tabletop_size: tuple[float, float] = (0.12, 0.23)
     handheld_pitch: float = 0.12
@@ -155,6 +157,7 @@ PRESETS: dict[str, WorldConfig] = {
     ),
     "pretrain": WorldConfig(
         name="pretrain",
+        shift=1.0,
         n_classes=30,
         class_set="pretrain",
         tabletop_size=(0.1, 0.35),
