@@ -6,6 +6,7 @@ Boxes are ``(x1, y1, x2, y2)`` in 0-based inclusive pixels: inside a W x H image
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import warnings
@@ -148,3 +149,17 @@ class ExistingFiles:
                 names = frozenset()
             self._listings[path.parent] = names
         return path.name in names
+
+
+def read_json_object(path: Path, missing: str) -> dict:
+    """The top-level JSON object of ``path``; `ScenarioError` naming the file when it is
+    absent (with the ``missing`` explanation), unreadable, not JSON or not an object."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: {missing}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ScenarioError(f"{path}: cannot read JSON ({error})") from None
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{path}: expected a JSON object, found {type(data).__name__}")
+    return data

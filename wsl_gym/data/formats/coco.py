@@ -8,7 +8,6 @@ continuous COCO coordinates) and ``categories``. A bbox becomes the 0-based incl
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from pathlib import Path, PurePosixPath
 
@@ -23,6 +22,7 @@ from ._common import (
     make_scenario,
     parse_float,
     parse_int,
+    read_json_object,
 )
 
 
@@ -82,14 +82,7 @@ def load_coco(
 
 def _read_json(path: Path) -> dict:
     """The top-level object of a COCO file."""
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ScenarioError(f"{path}: annotation file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise ScenarioError(f"{path}: cannot read JSON ({error})") from None
-    if not isinstance(data, dict):
-        raise ScenarioError(f"{path}: expected a JSON object, found {type(data).__name__}")
+    data = read_json_object(path, "annotation file not found")
     for key in ("images", "annotations", "categories"):
         if not isinstance(data.get(key, []), list):
             raise ScenarioError(f"{path}: {key!r} must be a list")

@@ -39,6 +39,7 @@ from ._common import (
     make_scenario,
     parse_float,
     parse_int,
+    read_json_object,
 )
 
 FORMAT = "wsl-gym-scenario"
@@ -87,14 +88,7 @@ def load_voc(root: str | Path, on_error: OnError = "raise") -> Scenario:
 
 def _read_header(path: Path, default_name: str) -> tuple[str, tuple[str, ...], dict]:
     """Name, class names and metadata from scenario.json."""
-    try:
-        header = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ScenarioError(f"{path}: not found (is this a scenario directory?)") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise ScenarioError(f"{path}: cannot read JSON ({error})") from None
-    if not isinstance(header, dict):
-        raise ScenarioError(f"{path}: expected a JSON object, found {type(header).__name__}")
+    header = read_json_object(path, "not found (is this a scenario directory?)")
     if header.get("format", FORMAT) != FORMAT:
         raise ScenarioError(f"{path}: format must be {FORMAT!r} (found {header['format']!r})")
     if header.get("version", VERSION) != VERSION:
