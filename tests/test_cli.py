@@ -1,0 +1,40 @@
+"""The `wsl-gym` command: every subcommand has --help, the scenario commands run, bad input
+gives exit code 2 and a message naming the culprit."""
+
+from __future__ import annotations
+
+import pytest
+
+from wsl_gym.cli import build_parser, main
+
+SUBCOMMANDS = ["make-scenario", "show-scenario", "train-rpn", "prepare", "demo"]
+
+
+def test_every_subcommand_is_listed():
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    assert sorted(sub.choices) == sorted(SUBCOMMANDS)
+
+
+@pytest.mark.parametrize("command", SUBCOMMANDS)
+def test_help(command, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main([command, "--help"])
+    assert exit_info.value.code == 0
+    assert "usage: wsl-gym " + command in capsys.readouterr().out
+
+
+def test_make_and_show_scenario(tmp_path, capsys):
+    out = tmp_path / "tiny"
+    assert main(["make-scenario", "tiny", "--out", str(out), "--jobs", "1"]) == 0
+    sheet = tmp_path / "sheet.png"
+    assert main(["show-scenario", str(out), "--out", str(sheet)]) == 0
+    text = capsys.readouterr().out
+    assert "labeled" in text and "boxes per class" in text
+    assert sheet.stat().st_size > 1000
+
+
+def test_bad_input_exits_2_naming_the_culprit(tmp_path, capsys):
+    assert main(["show-scenario", str(tmp_path / "nowhere")]) == 2
+    assert "nowhere/scenario.json" in capsys.readouterr().err
+    assert main(["make-scenario", "huge", "--out", str(tmp_path / "x")]) == 2
+    assert "unknown preset 'huge'" in capsys.readouterr().err
