@@ -42,6 +42,60 @@ def reduced_world(shift: float):
     })
 
 
+class FalkonMinibootstrap:
+    """The paper's recipe: one FALKON per class trained with Minibootstrap (the paper's
+    constants) on ground-truth positives and background RoIs of IoU < 0.3 (all of them are
+    candidates; Minibootstrap looks at 10 batches of 2,000)."""
+
+    def __init__(self, n_classes: int, rng: np.random.Generator) -> None:
+        self.n_classes, self.rng = n_classes, rng
+
+    def fit(self, x: np.ndarray, y: np.ndarray) -> FalkonMinibootstrap:
+        from wsl_gym.detector import Falkon
+        from wsl_gym.detector.minibootstrap import minibootstrap
+
+        self.mu = x.mean(0)
+        self.scale = 20 / np.linalg.norm(x - self.mu, axis=1).mean()
+        xn = self.normalise(x)
+        negatives = xn[y < 0]
+        self.models = []
+        for c in range(self.n_classes):
+            seed = int(self.rng.integers(2**31))
+
+            def fit(a, b, seed=seed):
+                return Falkon(SIGMA, penalty=PENALTY, n_centers=CENTRES, maxiter=20,
+                              seed=seed).fit(a, b)
+
+            model, _ = minibootstrap(xn[y == c], negatives, fit, lambda m, a: m.predict(a),
+                                     self.rng)
+            self.models.append(model)
+        return self
+
+    def normalise(self, x: np.ndarray) -> np.ndarray:
+        return (np.asarray(x, np.float32) - self.mu) * self.scale
+
+    def scores(self, x: np.ndarray) -> np.ndarray:
+        xn = self.normalise(x)
+        return np.stack([m.predict(xn) for m in self.models], axis=1)
+
+    def detect(self, feats, n: int) -> list[dict]:
+        return _detect(self.scores, feats, n, self.n_classes)
+
+
+def _detect(scores_of, feats, n: int, n_classes: int) -> list[dict]:
+    """Per-class NMS 0.3 over every proposal's class scores, at most 100 detections."""
+    out = []
+    for i in range(n):
+        boxes, _, x = feats.proposals(i)
+        scores = scores_of(x)
+        b = np.repeat(boxes, n_classes, 0)
+        s = scores.reshape(-1)
+        lab = np.tile(np.arange(n_classes), len(boxes))
+        keep = batched_nms(b, s, lab, 0.3)[:100]
+        out.append({"boxes": b[keep], "scores": s[keep], "labels": lab[keep]})
+    return out
+
+
 class StandIn:
     """One-vs-all Nystrom kernel ridge on normalised RoI features (±1 targets)."""
 
@@ -52,9 +106,9 @@ class StandIn:
         d = (a * a).sum(1)[:, None] + (b * b).sum(1)[None] - 2 * a @ b.T
         return np.exp(-np.maximum(d, 0) / (2 * SIGMA**2))
 
-    def fit(self, x: np.ndarray, y: np.ndarray, mu=None, scale=None) -> StandIn:
-        self.mu = x.mean(0) if mu is None else mu
-        self.scale = 20 / np.linalg.norm(x - self.mu, axis=1).mean() if scale is None else scale
+    def fit(self, x: np.ndarray, y: np.ndarray) -> StandIn:
+        self.mu = x.mean(0)
+        self.scale = 20 / np.linalg.norm(x - self.mu, axis=1).mean()
         xn = self.normalise(x)
         self.centres = xn[self.rng.choice(len(xn), min(CENTRES, len(xn)), replace=False)]
         targets = -np.ones((len(y), self.n_classes))
@@ -71,19 +125,11 @@ class StandIn:
         return (np.asarray(x, np.float32) - self.mu) * self.scale
 
     def detect(self, feats, n: int) -> list[dict]:
-        out = []
-        for i in range(n):
-            boxes, _, x = feats.proposals(i)
-            scores = self._kernel(self.normalise(x), self.centres) @ self.alpha
-            b = np.repeat(boxes, self.n_classes, 0)
-            s = scores.reshape(-1)
-            lab = np.tile(np.arange(self.n_classes), len(boxes))
-            keep = batched_nms(b, s, lab, 0.3)[:100]
-            out.append({"boxes": b[keep], "scores": s[keep], "labels": lab[keep]})
-        return out
+        return _detect(lambda x: self._kernel(self.normalise(x), self.centres) @ self.alpha,
+                       feats, n, self.n_classes)
 
 
-def examples(scenario, feats, split: str, rng: np.random.Generator):
+def examples(scenario, feats, split: str, rng: np.random.Generator, negatives: int):
     xs, ys = [], []
     for i, frame in enumerate(scenario.splits[split]):
         keep = ~frame.difficult
@@ -92,7 +138,7 @@ def examples(scenario, feats, split: str, rng: np.random.Generator):
         boxes, _, x = feats[split].proposals(i)
         iou = box_iou(boxes, frame.boxes).max(1) if len(frame.boxes) else np.zeros(len(boxes))
         background = np.flatnonzero(iou < 0.3)
-        pick = rng.choice(background, min(NEGATIVES, len(background)), replace=False)
+        pick = rng.choice(background, min(negatives, len(background)), replace=False)
         xs.append(np.asarray(x[pick], np.float32))
         ys.append(np.full(len(pick), -1))
     return np.concatenate(xs), np.concatenate(ys)
@@ -118,6 +164,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--shift", type=float, nargs="+", default=[0.5, 1.0])
     parser.add_argument("--out", type=Path, default=None, help="keep the worlds here")
+    parser.add_argument("--classifier", choices=["standin", "falkon"], default="standin",
+                        help="standin: ridge with 5 negatives per frame; falkon: FALKON + "
+                        "Minibootstrap over up to 40 background RoIs per frame")
     args = parser.parse_args()
     torch.set_num_threads(2)
     base = args.out or Path(tempfile.mkdtemp(prefix="shift-regime-"))
@@ -127,13 +176,15 @@ def main() -> None:
         prepare_features(scenario)
         feats = load_features(scenario)
         rng = np.random.default_rng(0)
-        x, y = examples(scenario, feats, "labeled", rng)
-        seed = StandIn(len(scenario.class_names), rng).fit(x, y)
+        learner = StandIn if args.classifier == "standin" else FalkonMinibootstrap
+        n_neg = NEGATIVES if args.classifier == "standin" else 40
+        x, y = examples(scenario, feats, "labeled", rng, n_neg)
+        seed = learner(len(scenario.class_names), rng).fit(x, y)
         seed_map = evaluate_detections(seed.detect(feats["test"], len(scenario.test)),
                                        scenario.annotations("test")).map
-        x2, y2 = examples(scenario, feats, "stream", rng)
-        oracle = StandIn(len(scenario.class_names), rng).fit(np.concatenate([x, x2]),
-                                                              np.concatenate([y, y2]))
+        x2, y2 = examples(scenario, feats, "stream", rng, n_neg)
+        oracle = learner(len(scenario.class_names), rng).fit(np.concatenate([x, x2]),
+                                                             np.concatenate([y, y2]))
         oracle_map = evaluate_detections(oracle.detect(feats["test"], len(scenario.test)),
                                          scenario.annotations("test")).map
         stream = seed.detect(feats["stream"], len(scenario.stream))

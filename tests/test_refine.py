@@ -64,7 +64,9 @@ def reference(X, boxes, gt, labels, n_classes, penalty=1000.0, min_iou=0.6):
 
 
 def rel_err(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.abs(a - b).max() / np.abs(b).max())
+    """Largest absolute difference over the largest magnitude of ``b`` (0 when equal)."""
+    diff = float(np.abs(a - b).max(initial=0.0))
+    return 0.0 if diff == 0 else diff / float(np.abs(b).max())
 
 
 def assert_same_model(a: BoxRefiner, b: BoxRefiner, tol: float = 1e-8) -> None:
@@ -72,11 +74,11 @@ def assert_same_model(a: BoxRefiner, b: BoxRefiner, tol: float = 1e-8) -> None:
     np.testing.assert_array_equal(a.has_model_, b.has_model_)
     for name in ("coef_", "intercept_", "target_mean_", "target_std_", "feature_mean_",
                  "cross_scatter_", "target_scatter_"):
-        assert rel_err(getattr(a, name), getattr(b, name)) < tol, name
+        assert rel_err(getattr(a, name), getattr(b, name)) <= tol, name
     for sa, sb in zip(a.feature_scatter_, b.feature_scatter_, strict=True):
         assert (sa is None) == (sb is None)
         if sa is not None:
-            assert rel_err(sa, sb) < tol
+            assert rel_err(sa, sb) <= tol
 
 
 def test_recovers_linear_deltas_and_improves_iou():
@@ -159,7 +161,7 @@ def test_pairs_below_min_iou_are_ignored():
     m = 300
     junk_gt = gt[:m]
     w = junk_gt[:, 2] - junk_gt[:, 0] + 1
-    shift = (0.2 + 0.5 * rng.random(m)) * w  # IoU <= 1/1.5 * ... well below 0.6
+    shift = (0.3 + 0.5 * rng.random(m)) * w  # IoU = (w - shift) / (w + shift) <= 0.54
     junk_boxes = junk_gt + np.stack([shift, 0 * shift, shift, 0 * shift], axis=1)
     assert (paired_box_iou(junk_boxes, junk_gt) < 0.6).all()
     junk_X = 1e3 * rng.normal(size=(m, X.shape[1]))
@@ -171,7 +173,7 @@ def test_pairs_below_min_iou_are_ignored():
                            3)
     assert_same_model(r2, ref, 1e-12)
     assert_same_model(r2, r, 1e-10)
-    # a pair exactly at min_iou is dropped (strictly above is required)
+    # IoU must be strictly above min_iou: identical boxes pass 1 - 1e-12, disjoint ones fail 0
     assert BoxRefiner(min_iou=1 - 1e-12).fit(X, gt, gt, labels, 3).has_model_.all()
     assert not BoxRefiner(min_iou=0.0).fit(X[:1], junk_boxes[:1] + 1e4, gt[:1], labels[:1],
                                            3).n_pairs_.any()
@@ -182,7 +184,9 @@ def test_class_with_too_few_pairs_passes_through():
     labels[labels == 2] = 1
     good = np.flatnonzero(paired_box_iou(boxes, gt) > 0.6)
     labels[good[:2]] = 2  # two usable pairs of class 2
-    r = BoxRefiner().fit(X, boxes, gt, labels, 4)
+    rest = np.ones(len(X), bool)
+    rest[good[2]] = False  # added later
+    r = BoxRefiner().fit(X[rest], boxes[rest], gt[rest], labels[rest], 4)
     assert r.n_pairs_[2] == 2 and r.n_pairs_[3] == 0
     np.testing.assert_array_equal(r.has_model_, [True, True, False, False])
     lq = np.array([2, 3, 0, 2])
