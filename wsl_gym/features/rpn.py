@@ -13,7 +13,6 @@ objects. Boxes follow the VOC inclusive-pixel convention.
 from __future__ import annotations
 
 import io
-import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -155,7 +154,3 @@ def load_rpn(path: str | Path = DEFAULT_RPN_WEIGHTS) -> RPNHead:
         p.requires_grad_(False)
     return head.eval()
 
-
-def rpn_record(path: str | Path = DEFAULT_RPN_WEIGHTS) -> dict:
-    """The training record stored beside the weights (command, seed, recall figures)."""
-    return json.loads(Path(path).with_suffix(".json").read_text())
