@@ -159,18 +159,18 @@ class FeatureExtractor:
             "rpn_sha256": None if self.rpn_weights is None else file_sha256(self.rpn_weights),
         }
 
-    def input_scale(self, image: np.ndarray) -> float:
-        """Factor by which ``image`` is resized before the backbone."""
-        return self.config.input_height / image.shape[0]
+    def input_size(self, image: np.ndarray) -> tuple[tuple[int, int], float]:
+        """(height, width) of ``image`` once resized for the backbone, and the factor."""
+        h, w = image.shape[:2]
+        scale = self.config.input_height / h
+        return (self.config.input_height, max(1, int(round(w * scale)))), scale
 
     def backbone_maps(self, images: Sequence[np.ndarray]) -> tuple[dict[str, torch.Tensor], float]:
         """Backbone maps of same-size uint8 RGB images, and their resize factor."""
         shapes = {im.shape for im in images}
         if len(shapes) != 1:
             raise ValueError(f"backbone_maps needs images of one size, found {sorted(shapes)}")
-        h, w = images[0].shape[:2]
-        scale = self.config.input_height / h
-        size = (self.config.input_height, max(1, int(round(w * scale))))
+        size, scale = self.input_size(images[0])
         x = self.backbone.preprocess(list(images), None if scale == 1.0 else size)
         return self.backbone.feature_maps(x), scale
 
@@ -192,7 +192,6 @@ class FeatureExtractor:
         self, images: list[np.ndarray], extra: list[np.ndarray]
     ) -> list[ImageFeatures]:
         maps, scale = self.backbone_maps(images)
-        w = images[0].shape[1]
         with torch.inference_mode():
             fused = fuse_maps(maps, self.rpn.config.maps)
             logits, deltas = self.rpn(fused)
@@ -200,7 +199,7 @@ class FeatureExtractor:
         if grid not in self._anchors:
             self._anchors[grid] = grid_anchors(grid[0], grid[1], self.rpn.config)
         anchors = self._anchors[grid]
-        in_h, in_w = self.config.input_height, max(1, int(round(w * scale)))
+        (in_h, in_w), _ = self.input_size(images[0])
         per_image = []
         for i in range(len(images)):
             boxes, obj = proposals(logits[i].numpy(), deltas[i].numpy(), anchors, in_w, in_h,

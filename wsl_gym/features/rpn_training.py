@@ -67,9 +67,9 @@ def anchor_targets(
 
 def _cache_maps(
     extractor: FeatureExtractor, frames: Sequence[Frame], names: tuple[str, ...], desc: str
-) -> tuple[list[dict[str, torch.Tensor]], list[np.ndarray], tuple[int, int]]:
+) -> tuple[list[dict[str, torch.Tensor]], list[np.ndarray]]:
     """Backbone maps (float16) and input-pixel boxes of every frame."""
-    maps_out, boxes_out, in_size = [], [], None
+    maps_out, boxes_out = [], []
     bs = extractor.config.batch_size
     with progress_bar(len(frames), desc) as bar:
         for start in range(0, len(frames), bs):
@@ -79,9 +79,8 @@ def _cache_maps(
             for i, f in enumerate(chunk):
                 maps_out.append({n: maps[n][i].to(torch.float16).clone() for n in names})
                 boxes_out.append(to_input_boxes(f.boxes, scale))
-            in_size = (extractor.config.input_height, int(round(images[0].shape[1] * scale)))
             bar.update(len(chunk))
-    return maps_out, boxes_out, in_size
+    return maps_out, boxes_out
 
 
 def train_rpn(
@@ -90,7 +89,7 @@ def train_rpn(
 ) -> tuple[RPNHead, list[dict[str, float]]]:
     """Train an `RPNHead` on ``frames`` (all of one image size); returns it frozen in eval
     mode and the per-epoch history (loss, objectness loss, box loss, seconds)."""
-    maps, boxes, (in_h, in_w) = _cache_maps(extractor, frames, rpn_config.maps, "rpn: features")
+    maps, boxes = _cache_maps(extractor, frames, rpn_config.maps, "rpn: features")
     fused0 = fuse_maps({k: v[None] for k, v in maps[0].items()}, rpn_config.maps)
     grid = tuple(fused0.shape[-2:])
     anchors = grid_anchors(grid[0], grid[1], rpn_config)
