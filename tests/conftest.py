@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pytest
 
 from wsl_gym.data import Scenario, load_scenario
 from wsl_gym.data.synthetic import make_scenario
+from wsl_gym.features.cache import SplitFeatures, load_features, prepare_features
 
 
 @pytest.fixture(scope="session")
@@ -21,3 +23,14 @@ def tiny_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def tiny(tiny_dir: Path) -> Scenario:
     return load_scenario(tiny_dir)
+
+
+@pytest.fixture(scope="session")
+def tiny_features(tiny_dir: Path, tmp_path_factory: pytest.TempPathFactory
+                  ) -> tuple[Scenario, dict[str, SplitFeatures]]:
+    """A copy of ``tiny`` with its feature cache prepared, and the loaded features."""
+    root = tmp_path_factory.mktemp("prepared") / "tiny"
+    shutil.copytree(tiny_dir, root)
+    scenario = load_scenario(root)
+    prepare_features(scenario, progress=False)
+    return scenario, load_features(scenario)

@@ -114,6 +114,9 @@ def test_batched_nms_matches_loop(cases):
             expected += [int(idx[k]) for k in nms_loop(boxes[idx], scores[idx], 0.4)]
         expected.sort(key=lambda i: (-scores[i], i))
         assert batched_nms(boxes, scores, labels, 0.4).tolist() == expected
+        for limit in (0, 1, 3):
+            got = batched_nms(boxes, scores, labels, 0.4, max_output=limit)
+            assert got.tolist() == expected[:limit]
 
 
 def test_batched_nms_keeps_overlaps_of_other_labels():

@@ -130,6 +130,21 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_seed(args: argparse.Namespace) -> int:
+    import torch
+
+    from wsl_gym._io import atomic_write_json
+    from wsl_gym.detector.figures import format_seed_figures, seed_figures
+
+    torch.set_num_threads(args.threads)
+    figures = seed_figures(args.scenario_dir, seeds=args.seeds)
+    print(format_seed_figures(figures))
+    if args.json:
+        atomic_write_json(args.json, figures)
+        print(f"figures written to {args.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``wsl-gym`` command, one subcommand per job."""
     parser = argparse.ArgumentParser(
@@ -198,6 +213,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="use torchvision's Mask R-CNN R50-FPN with this COCO state-dict file "
                    "instead of the default extractor (needs the [maskrcnn] extra)")
     p.set_defaults(func=_cmd_prepare)
+
+    p = sub.add_parser(
+        "seed",
+        help="train the seed model, print seed and oracle test mAP",
+        description="Fit the seed detector on the labeled split (for each seed), print its "
+        "test mAP, the oracle's (seed + every stream frame with its ground truth) and the "
+        "stream objects the seed misses at score 0.5; mean and std over the seeds.",
+    )
+    p.add_argument("scenario_dir", type=Path, help="scenario directory with prepared features")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2],
+                   help="detector seeds (centres, Minibootstrap order); default 0 1 2")
+    p.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    p.add_argument("--threads", type=int, default=jobs_default, help="torch threads")
+    p.set_defaults(func=_cmd_seed)
 
     p = sub.add_parser(
         "demo",

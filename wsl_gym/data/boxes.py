@@ -109,22 +109,39 @@ def nms(
 
 
 def batched_nms(
-    boxes: ArrayLike, scores: ArrayLike, labels: ArrayLike, iou_threshold: float
+    boxes: ArrayLike, scores: ArrayLike, labels: ArrayLike, iou_threshold: float,
+    max_output: int | None = None,
 ) -> np.ndarray:
     """(N, 4) xyxy, (N,) scores, (N,) labels -> (K,) int64 indices kept by per-label NMS.
 
     Boxes suppress only boxes of the same label, with the rules of `nms`; the result is
-    sorted by descending score, equal scores in index order.
+    sorted by descending score, equal scores in index order. With ``max_output`` it is the
+    first ``max_output`` indices of the full result. One greedy pass in that global order
+    (each label's boxes are visited in their own NMS order, so the kept sets are those of
+    separate per-label runs), stopping once ``max_output`` boxes are kept.
     """
     b = as_boxes(boxes)
     s = _as_scores(scores, len(b))
     lab = _as_vector(labels, len(b), "labels")
-    keep = [np.zeros(0, dtype=np.int64)]
-    for label in np.unique(lab):
-        idx = np.flatnonzero(lab == label)
-        keep.append(idx[_nms_sorted(b[idx], s[idx], iou_threshold)])
-    kept = np.concatenate(keep)
-    return kept[np.lexsort((kept, -s[kept]))]
+    order = np.argsort(-s, kind="stable")
+    limit = len(order) if max_output is None else max_output
+    x1, y1, x2, y2 = b.T
+    areas = (x2 - x1 + 1) * (y2 - y1 + 1)
+    keep = []
+    while order.size and len(keep) < limit:
+        best, rest = order[0], order[1:]
+        keep.append(best)
+        same = rest[lab[rest] == lab[best]]
+        iw = np.minimum(x2[best], x2[same]) - np.maximum(x1[best], x1[same]) + 1
+        ih = np.minimum(y2[best], y2[same]) - np.maximum(y1[best], y1[same]) + 1
+        inter = np.maximum(iw, 0) * np.maximum(ih, 0)
+        union = areas[best] + areas[same] - inter
+        with np.errstate(divide="ignore", invalid="ignore"):
+            iou = np.where(union > 0, inter / union, 0.0)
+        suppressed = same[iou > iou_threshold]
+        order = rest[~np.isin(rest, suppressed, assume_unique=True)] if len(suppressed) \
+            else rest
+    return np.asarray(keep, dtype=np.int64)
 
 
 def clip_boxes(boxes: ArrayLike, width: int, height: int) -> np.ndarray:

@@ -313,13 +313,16 @@ class BoxRefiner:
         self._check_n_features(X)
         b = _check_boxes(boxes, X.shape[0], "boxes")
         lab = _check_labels(labels, X.shape[0], self.n_classes_)
-        out = b.copy()
+        deltas = np.zeros((len(b), 4))
         for c in np.unique(lab):
             if not self.has_model_[c]:
                 continue
             idx = np.flatnonzero(lab == c)
             u = X[idx].astype(np.float64) @ self.coef_[c] + self.intercept_[c]
-            out[idx] = decode_deltas(b[idx], u * self.target_std_[c] + self.target_mean_[c])
+            deltas[idx] = u * self.target_std_[c] + self.target_mean_[c]
+        out = decode_deltas(b, deltas)
+        unchanged = ~self.has_model_[lab]
+        out[unchanged] = b[unchanged]
         return out if width is None else clip_boxes(out, width, height)
 
     def copy(self) -> BoxRefiner:

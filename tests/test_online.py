@@ -1,0 +1,202 @@
+"""OnlineDetector: incremental updates equal a refit, Minibootstrap, refinement, prediction."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from wsl_gym.data.boxes import box_iou, paired_box_iou
+from wsl_gym.detector import (
+    DetectorConfig,
+    Falkon,
+    MinibootstrapConfig,
+    NotFittedError,
+    OnlineDetector,
+    minibootstrap,
+)
+from wsl_gym.detector.bank import ground_truth_examples
+from wsl_gym.detector.protocol import oracle_detector, seed_detector, stream_report
+
+CONFIG = DetectorConfig(n_centers=300, minibootstrap=MinibootstrapConfig(500, 4),
+                        refine_dims=64)
+
+
+@pytest.fixture(scope="module")
+def seeded(tiny_features):
+    scenario, feats = tiny_features
+    return scenario, feats, seed_detector(scenario, feats, CONFIG)
+
+
+@pytest.fixture(scope="module")
+def stream(seeded):
+    scenario, feats, det = seeded
+    return det.bank(feats["stream"], scenario.stream)
+
+
+def _updated(det, stream, frames):
+    """A copy of ``det`` with queries, SS-baseline and positives-only pseudo-labels added."""
+    new = det.copy()
+    for k, i in enumerate(frames):
+        if k % 3 == 0:
+            new.add(stream.ground_truth(i))
+        else:
+            pseudo = stream.pseudo(i, det.predict(stream, i), threshold=-0.5)
+            new.add(pseudo, mode="all" if k % 3 == 1 else "positives")
+    return new.retrain()
+
+
+def test_incremental_updates_equal_a_refit_from_scratch(seeded, stream):
+    scenario, feats, det = seeded
+    new = _updated(det, stream, range(0, 30))
+    X, Y = new.training_set()
+    assert len(X) == new.n_rows_ > det.n_rows_
+    ref = Falkon(CONFIG.sigma, penalty=CONFIG.penalty, maxiter=CONFIG.maxiter).fit(
+        X, Y, centers=new.basis_.centers)
+    probe = det.basis_.normalise(feats["val"].proposals(0)[2][:50])
+    expected = ref.predict(probe)
+    got = new.basis_.kernel_rows_normalised(probe).astype(np.float64) @ new.alpha_
+    scale = np.abs(expected).max()
+    np.testing.assert_allclose(got, expected, atol=1e-4 * scale)
+    # the stored model is the refit's to rounding of the kernel rows (float32 vs float64)
+    assert np.linalg.norm(new.alpha_ - ref.alpha_) <= 1e-3 * np.linalg.norm(ref.alpha_)
+
+
+def test_update_does_not_depend_on_the_order_of_frames(seeded, stream):
+    _, _, det = seeded
+    frames = list(range(10, 22))
+    a = _updated(det, stream, frames)
+    b = det.copy()
+    for k, i in reversed(list(enumerate(frames))):
+        if k % 3 == 0:
+            b.add(stream.ground_truth(i))
+        else:
+            pseudo = stream.pseudo(i, det.predict(stream, i), threshold=-0.5)
+            b.add(pseudo, mode="all" if k % 3 == 1 else "positives")
+    b.retrain()
+    np.testing.assert_allclose(a.alpha_, b.alpha_, rtol=1e-9,
+                               atol=1e-9 * np.abs(a.alpha_).max())
+    np.testing.assert_allclose(a.refiner_.coef_, b.refiner_.coef_, atol=1e-10)
+
+
+def test_added_negatives_are_the_hard_ones_of_the_last_retrain(seeded, stream):
+    _, _, det = seeded
+    ex = stream.ground_truth(3)
+    scores = (ex.negative_rows(det.basis_) @ det.alpha_).max(1)
+    new = det.copy().add(ex)
+    assert new.n_negatives_ - det.n_negatives_ == int((scores > -0.7).sum())
+    assert new.n_positives_ - det.n_positives_ == len(ex.positive_labels)
+    positives_only = det.copy().add(ex, mode="positives")
+    assert positives_only.n_negatives_ == det.n_negatives_
+
+
+def test_seed_minibootstrap_matches_the_reference_loop(tiny_features):
+    """The shared-system Minibootstrap keeps the negatives and gives the model that the
+    reference :func:`minibootstrap` gives with the same batches, centres and joint rule."""
+    scenario, feats = tiny_features
+    det = seed_detector(scenario, feats, CONFIG)
+    examples = ground_truth_examples(feats["labeled"], scenario.labeled)
+    P = np.concatenate([e.positives for e in examples]).astype(np.float32)
+    labels = np.concatenate([e.positive_labels for e in examples])
+    rng = np.random.default_rng(CONFIG.seed)
+    from wsl_gym.detector.online import _sample_negatives
+
+    mb = CONFIG.minibootstrap
+    N = _sample_negatives(examples, mb.batch_size * mb.iterations, rng)
+    Pn, Nn = det.basis_.normalise(P), det.basis_.normalise(N)
+    k = len(scenario.class_names)
+
+    def fit(x, y):
+        Y = -np.ones((len(x), k))
+        Y[np.arange(len(Pn)), labels] = 1.0
+        return Falkon(CONFIG.sigma, penalty=CONFIG.penalty, maxiter=CONFIG.maxiter).fit(
+            x, Y, centers=det.basis_.centers)
+
+    class InOrder:
+        def permutation(self, n):
+            return np.arange(n)
+
+    model, kept = minibootstrap(Pn, Nn, fit, lambda m, x: m.predict(x).max(1), InOrder(), mb)
+    X, _ = det.training_set()
+    np.testing.assert_allclose(X[len(Pn):], Nn[kept])
+    assert np.linalg.norm(det.alpha_ - model.alpha_) <= 1e-3 * np.linalg.norm(model.alpha_)
+
+
+def test_refinement_moves_held_out_rois_toward_their_boxes(seeded):
+    scenario, feats, det = seeded
+    bank = det.bank(feats["test"], scenario.test)
+    before, after = [], []
+    for i, frame in enumerate(scenario.test):
+        boxes, X = bank.proposals(i)
+        if not len(frame.boxes):
+            continue
+        iou = box_iou(boxes, frame.boxes)
+        best = iou.argmax(1)
+        sel = np.flatnonzero((iou.max(1) > 0.4) & (iou.max(1) < 0.8))
+        if not len(sel):
+            continue
+        target = frame.boxes[best[sel]]
+        refined = det.refiner_.predict(bank.refine_features(i)[sel], boxes[sel],
+                                       frame.labels[best[sel]])
+        before.append(paired_box_iou(boxes[sel], target))
+        after.append(paired_box_iou(refined, target))
+    before, after = np.concatenate(before), np.concatenate(after)
+    assert len(before) > 50
+    assert after.mean() > before.mean() + 0.03
+    assert (after > before).mean() > 0.6
+
+
+def test_predict_is_nms_ed_capped_and_sorted(seeded, stream):
+    _, _, det = seeded
+    for i in range(0, len(stream), 7):
+        d = det.predict(stream, i)
+        assert 0 < len(d) <= CONFIG.max_detections
+        assert np.all(np.diff(d.scores) <= 0)
+        frame = stream.frames[i]
+        assert (d.boxes[:, :2] >= 0).all() and (d.boxes[:, 2] <= frame.width - 1).all()
+        for c in np.unique(d.labels):
+            b = d.boxes[d.labels == c]
+            iou = box_iou(b, b) - np.eye(len(b))
+            assert iou.max(initial=0) <= CONFIG.nms_iou
+        scores = det.scores(stream, i)
+        np.testing.assert_allclose(d.scores, scores[d.rois, d.labels], rtol=1e-6)
+
+
+def test_oracle_beats_the_seed_and_copies_are_independent(seeded, stream):
+    scenario, feats, det = seeded
+    test = det.bank(feats["test"], scenario.test)
+    before = det.evaluate(test).map
+    oracle = oracle_detector(det, stream, progress=False)
+    assert det.evaluate(test).map == before  # the seed was not touched
+    assert oracle.evaluate(test).map > before
+    report = stream_report(det, stream)
+    assert report.objects == sum(int((~f.difficult).sum()) for f in scenario.stream)
+    assert 0 <= report.missed <= report.objects
+
+
+def test_same_seed_same_model_other_seed_other_centres(tiny_features, seeded):
+    scenario, feats, det = seeded
+    again = seed_detector(scenario, feats, CONFIG)
+    np.testing.assert_array_equal(again.alpha_, det.alpha_)
+    other = seed_detector(scenario, feats, replace(CONFIG, seed=1))
+    assert not np.array_equal(other.basis_.centers, det.basis_.centers)
+
+
+def test_bad_inputs_are_named(seeded, stream, tiny_features):
+    scenario, feats, det = seeded
+    with pytest.raises(NotFittedError):
+        OnlineDetector(4).add(stream.ground_truth(0))
+    with pytest.raises(ValueError, match="mode"):
+        det.copy().add(stream.ground_truth(0), mode="negatives")
+    other = seed_detector(scenario, feats, replace(CONFIG, seed=2))
+    with pytest.raises(ValueError, match="another seed model"):
+        det.predict(other.bank(feats["stream"], scenario.stream), 0)
+    with pytest.raises(IndexError, match="out of range"):
+        det.predict(stream, len(stream))
+    with pytest.raises(ValueError, match="cover"):
+        det.bank(feats["val"], scenario.stream)
+    with pytest.raises(ValueError, match="n_classes"):
+        OnlineDetector(0)
+    with pytest.raises(ValueError, match="at least one frame"):
+        OnlineDetector(4, CONFIG).fit([])

@@ -1,0 +1,291 @@
+"""What the on-line detector fixes at seed time, and a split's features seen through it.
+
+:class:`FeatureBasis` is everything the seed fit freezes: the feature normalisation
+``x <- (x - mu) * 20 / mean ||x - mu||``, the Nyström centres with FALKON's preconditioner
+``(T, A)``, and the projection the box refiner works in. Because it never changes
+afterwards, the kernel rows ``k(x, centres)`` of a cached RoI are fixed for the detector's
+whole life (every copy, every update), so :class:`FrameBank` computes them once per frame,
+on first use, and keeps them: scoring a frame is then one ``(P, M) x (M, k)`` product.
+
+:class:`FrameExamples` is what one annotated frame teaches the detector (classifier
+positives and background candidates, box-refinement pairs), made by
+:meth:`FrameBank.ground_truth` (a query: the oracle's boxes) or :meth:`FrameBank.pseudo`
+(the detector's own confident detections).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+
+from wsl_gym.data.boxes import as_boxes, box_iou
+from wsl_gym.data.scenario import Frame
+from wsl_gym.detector.falkon import GaussianKernel
+
+__all__ = ["Detections", "FeatureBasis", "FrameBank", "FrameExamples", "ground_truth_examples"]
+
+NORM_TARGET = 20.0
+"""Mean norm of the centred seed features after normalisation (the reference code's 20)."""
+
+
+@dataclass(frozen=True)
+class Detections:
+    """One frame's detections, best first: boxes (n, 4) float64 xyxy (VOC inclusive
+    pixels), scores (n,), labels (n,) int64, rois (n,) the proposal each one came from."""
+
+    boxes: np.ndarray
+    scores: np.ndarray
+    labels: np.ndarray
+    rois: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.scores)
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        """The format of :func:`wsl_gym.metrics.evaluate_detections`."""
+        return {"boxes": self.boxes, "scores": self.scores, "labels": self.labels}
+
+
+class FeatureBasis:
+    """Normalisation, Nyström centres, preconditioner and refinement projection of a seed.
+
+    ``mean: (D,)``, ``scale`` (so that normalised seed features have mean norm 20),
+    ``centers: (M, D)`` normalised float32, ``T, A: (M, M)`` float64 torch (see
+    :func:`wsl_gym.detector.falkon.precondition`), ``projection: (D, r)`` or ``None`` (the
+    refiner then sees the normalised features themselves). Kernel rows are computed in
+    float32 (relative error ~1e-7, :class:`~wsl_gym.detector.falkon.GaussianKernel`).
+    """
+
+    def __init__(self, mean: np.ndarray, scale: float, centers: np.ndarray, sigma: float,
+                 T: torch.Tensor, A: torch.Tensor, projection: np.ndarray | None) -> None:
+        self.mean = mean.astype(np.float32)
+        self.scale = float(scale)
+        self.centers = centers.astype(np.float32)
+        self.kernel = GaussianKernel(sigma, dtype="float32")
+        self.T, self.A = T, A
+        self.projection = None if projection is None else projection.astype(np.float32)
+
+    @property
+    def n_centers(self) -> int:
+        return len(self.centers)
+
+    def normalise(self, X: np.ndarray) -> np.ndarray:
+        """``(X - mean) * scale`` as float32."""
+        return (np.asarray(X, dtype=np.float32) - self.mean) * np.float32(self.scale)
+
+    def kernel_rows(self, X: np.ndarray) -> np.ndarray:
+        """``k(normalise(X), centers): (n, M)`` float32 for raw features ``X: (n, D)``."""
+        return self.kernel_rows_normalised(self.normalise(X))
+
+    def kernel_rows_normalised(self, Xn: np.ndarray) -> np.ndarray:
+        """``k(Xn, centers): (n, M)`` float32 for already normalised ``Xn``."""
+        out = np.empty((len(Xn), self.n_centers), dtype=np.float32)
+        for start, block in self.kernel.blocks(Xn, self.centers):
+            out[start:start + len(block)] = block.numpy()
+        return out
+
+    def refine_features(self, X: np.ndarray) -> np.ndarray:
+        """What the box refiner regresses from: normalised (and projected) ``X``, float32."""
+        Xn = self.normalise(X)
+        return Xn if self.projection is None else Xn @ self.projection
+
+
+@dataclass(frozen=True)
+class FrameExamples:
+    """What one frame teaches the detector.
+
+    ``positives: (p, D)`` raw features of its labelled boxes, ``positive_labels: (p,)``.
+    The frame's proposals ``roi_boxes: (P, 4)`` and ``roi_features: (P, D)`` (a view of the
+    feature cache), of which ``negative_rois`` are background candidates (IoU below the
+    detector's ``negative_iou`` with every box of the frame) and ``refine_rois`` are
+    box-refinement pairs (IoU above ``refine_min_iou`` with a box), each to be moved onto
+    ``refine_targets: (r, 4)`` of class ``refine_labels``. ``basis``, ``positive_kernel``
+    and ``roi_kernel: (P, M)`` are set when the examples come from a :class:`FrameBank`,
+    so the detector need not recompute kernel rows it already has.
+    """
+
+    positives: np.ndarray
+    positive_labels: np.ndarray
+    roi_boxes: np.ndarray
+    roi_features: np.ndarray
+    negative_rois: np.ndarray
+    refine_rois: np.ndarray
+    refine_targets: np.ndarray
+    refine_labels: np.ndarray
+    basis: FeatureBasis | None = None
+    positive_kernel: np.ndarray | None = None
+    roi_kernel: np.ndarray | None = None
+
+    @property
+    def negatives(self) -> np.ndarray:
+        """Features ``(q, D)`` of the background candidates."""
+        return self.roi_features[self.negative_rois]
+
+    def positive_rows(self, basis: FeatureBasis) -> np.ndarray:
+        """Kernel rows of ``positives`` against ``basis``'s centres."""
+        if self.positive_kernel is not None and self.basis is basis:
+            return self.positive_kernel
+        return basis.kernel_rows(self.positives)
+
+    def negative_rows(self, basis: FeatureBasis, rois: np.ndarray | None = None) -> np.ndarray:
+        """Kernel rows of the background candidates (or of ``rois`` among them)."""
+        rois = self.negative_rois if rois is None else rois
+        if self.roi_kernel is not None and self.basis is basis:
+            return self.roi_kernel[rois]
+        return basis.kernel_rows(self.roi_features[rois])
+
+
+def frame_examples(roi_boxes: np.ndarray, roi_features: np.ndarray, boxes: np.ndarray,
+                   labels: np.ndarray, positives: np.ndarray, ignore: np.ndarray,
+                   negative_iou: float, refine_min_iou: float) -> FrameExamples:
+    """Examples of a frame whose labelled boxes are ``boxes: (m, 4)`` of ``labels``.
+
+    ``positives: (m', D)`` are the features of the boxes not in ``ignore`` (difficult);
+    every box, ignored or not, keeps its RoIs out of the negatives; only the others are
+    refinement targets.
+    """
+    boxes = as_boxes(boxes, "boxes")
+    labels = np.asarray(labels, dtype=np.int64)
+    iou = box_iou(roi_boxes, boxes) if len(boxes) else np.zeros((len(roi_boxes), 0))
+    kept = ~np.asarray(ignore, dtype=bool)
+    iou_kept = iou[:, kept]
+    best = iou_kept.argmax(1) if kept.any() else np.zeros(len(roi_boxes), dtype=np.int64)
+    refine = np.flatnonzero(iou_kept.max(1, initial=0.0) > refine_min_iou)
+    return FrameExamples(
+        positives=positives,
+        positive_labels=labels[kept],
+        roi_boxes=roi_boxes,
+        roi_features=roi_features,
+        negative_rois=np.flatnonzero(iou.max(1, initial=0.0) < negative_iou),
+        refine_rois=refine,
+        refine_targets=boxes[kept][best[refine]],
+        refine_labels=labels[kept][best[refine]],
+    )
+
+
+def ground_truth_examples(features, frames, negative_iou: float = 0.3,
+                          refine_min_iou: float = 0.6) -> list[FrameExamples]:
+    """Examples of every frame of a split with its ground truth (e.g. the seed's frames)."""
+    if len(features) != len(frames):
+        raise ValueError(f"features cover {len(features)} frames but {len(frames)} frames "
+                         f"were given")
+    out = []
+    for i, frame in enumerate(frames):
+        roi_boxes, _, X = features.proposals(i)
+        gt = _checked_gt(features, i, frame)
+        out.append(frame_examples(roi_boxes, X, frame.boxes, frame.labels,
+                                  gt[~frame.difficult], frame.difficult, negative_iou,
+                                  refine_min_iou))
+    return out
+
+
+def _checked_gt(features, i: int, frame: Frame) -> np.ndarray:
+    gt = features.gt(i)
+    if len(gt) != len(frame.boxes):
+        raise ValueError(f"frame {frame.frame_id!r}: the feature cache holds {len(gt)} "
+                         f"ground-truth boxes but the annotation has {len(frame.boxes)}; "
+                         f"run `wsl-gym prepare` again")
+    return gt
+
+
+class FrameBank:
+    """One split's cached features with their kernel rows against a :class:`FeatureBasis`.
+
+    ``features`` is a :class:`~wsl_gym.features.cache.SplitFeatures`; ``frames`` the
+    split's frames (image sizes for clipping, ground truth for :meth:`ground_truth`).
+    Kernel rows ``(P_i, M)`` and refinement features are computed per frame on first use
+    and kept (``precompute()`` does all frames at once); memory ``P M`` float32 per frame.
+    """
+
+    def __init__(self, features, frames: tuple[Frame, ...] | list[Frame], basis: FeatureBasis,
+                 negative_iou: float = 0.3, refine_min_iou: float = 0.6) -> None:
+        if len(features) != len(frames):
+            raise ValueError(f"features cover {len(features)} frames but {len(frames)} frames "
+                             f"were given")
+        self.features = features
+        self.frames = tuple(frames)
+        self.basis = basis
+        self.negative_iou = negative_iou
+        self.refine_min_iou = refine_min_iou
+        n, p = features.boxes.shape[:2]
+        self._kernel = np.zeros((n, p, basis.n_centers), dtype=np.float32)
+        self._refine: list[np.ndarray | None] = [None] * n
+        self._ready = np.zeros(n, dtype=bool)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def _check_index(self, i: int) -> int:
+        if not (isinstance(i, int | np.integer) and 0 <= i < len(self)):
+            raise IndexError(f"frame index {i!r} is out of range for a split of "
+                             f"{len(self)} frames")
+        return int(i)
+
+    def _fill(self, indices: np.ndarray) -> None:
+        todo = [int(i) for i in indices if not self._ready[i]]
+        if not todo:
+            return
+        counts = self.features.num_proposals[todo]
+        X = np.concatenate([self.features.proposals(i)[2] for i in todo])
+        K = self.basis.kernel_rows(X)
+        R = self.basis.refine_features(X)
+        offsets = np.concatenate([[0], np.cumsum(counts)])
+        for i, lo, hi in zip(todo, offsets[:-1], offsets[1:], strict=True):
+            self._kernel[i, :hi - lo] = K[lo:hi]
+            self._refine[i] = R[lo:hi]
+            self._ready[i] = True
+
+    def precompute(self, batch: int = 32) -> FrameBank:
+        """Compute the kernel rows of every frame now; returns ``self``."""
+        for start in range(0, len(self), batch):
+            self._fill(np.arange(start, min(start + batch, len(self))))
+        return self
+
+    def kernel(self, i: int) -> np.ndarray:
+        """Kernel rows ``(P_i, M)`` float32 of frame ``i``'s proposals."""
+        i = self._check_index(i)
+        self._fill(np.array([i]))
+        return self._kernel[i, :int(self.features.num_proposals[i])]
+
+    def refine_features(self, i: int) -> np.ndarray:
+        """Refinement features ``(P_i, r)`` float32 of frame ``i``'s proposals."""
+        i = self._check_index(i)
+        self._fill(np.array([i]))
+        return self._refine[i]
+
+    def proposals(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Frame ``i``'s proposal boxes ``(P_i, 4)`` and raw features ``(P_i, D)``."""
+        boxes, _, X = self.features.proposals(self._check_index(i))
+        return boxes, X
+
+    def ground_truth(self, i: int) -> FrameExamples:
+        """Examples of frame ``i`` with its ground truth (a query): positives are the
+        cached features of its non-difficult boxes."""
+        i = self._check_index(i)
+        frame = self.frames[i]
+        positives = _checked_gt(self.features, i, frame)[~frame.difficult]
+        return self._examples(i, frame.boxes, frame.labels, positives, frame.difficult,
+                              positive_kernel=None)
+
+    def pseudo(self, i: int, detections: Detections, threshold: float = 0.5) -> FrameExamples:
+        """Examples of frame ``i`` labelled with its detections scoring ``>= threshold``:
+        each positive is the feature of the proposal its detection came from."""
+        i = self._check_index(i)
+        sel = np.flatnonzero(detections.scores >= threshold)
+        rois = detections.rois[sel]
+        _, X = self.proposals(i)
+        return self._examples(i, detections.boxes[sel], detections.labels[sel], X[rois],
+                              np.zeros(len(sel), dtype=bool),
+                              positive_kernel=self.kernel(i)[rois])
+
+    def _examples(self, i: int, boxes: np.ndarray, labels: np.ndarray, positives: np.ndarray,
+                  ignore: np.ndarray, positive_kernel: np.ndarray | None) -> FrameExamples:
+        roi_boxes, X = self.proposals(i)
+        ex = frame_examples(roi_boxes, X, boxes, labels, positives, ignore,
+                            self.negative_iou, self.refine_min_iou)
+        if positive_kernel is None:
+            positive_kernel = self.basis.kernel_rows(positives)
+        return replace(ex, basis=self.basis, positive_kernel=positive_kernel,
+                       roi_kernel=self.kernel(i))

@@ -1,0 +1,366 @@
+r"""The paper's on-line detector over cached RoI features: fit a seed, add frames, retrain.
+
+Classifiers. One-vs-all FALKON for the ``k`` classes, solved together: all classes share
+the Nyström centres, the preconditioner and the whitened Gram matrix
+``G = Phi^T Phi`` (``Phi = k(X, C) T^{-1}``, :mod:`wsl_gym.detector.falkon`), and differ
+only in their targets: a positive of class ``c`` has target +1 for ``c`` and -1 for every
+other class (so a class's positives are negatives of the others), a background RoI -1 for
+all. One system with ``k`` right-hand sides costs one ``M x M`` product per CG iteration
+for all classes, which is what makes a retrain cheap.
+
+Seed fit (:meth:`OnlineDetector.fit`). Features are normalised ``x <- (x - mu) * 20 /
+mean ||x - mu||`` with ``mu`` and the norm of the seed's positives and the negatives
+Minibootstrap looks at. ``M`` centres are drawn uniformly: at most ``M / 2`` from the
+positives, the rest from those negatives. Minibootstrap (the paper's constants) runs on the
+shared system: a negative is easy when its score is below -0.9 for *every* class and hard
+when it is above -0.7 for *some* class (the one-vs-all rule of the paper applied to all
+classes at once, since they share their training rows). With the centres fixed, dropping
+and adding negatives updates ``G`` and ``Phi^T Y`` by those rows only.
+
+Incremental rule (:meth:`OnlineDetector.add`, :meth:`OnlineDetector.retrain`). Positives of
+an added frame are always added. Its background candidates (``mode="all"``) go through one
+Minibootstrap step against the model of the last retrain: those scoring above ``hard``
+(-0.7) for some class are added, the others are dropped; negatives already in the training
+set are never revisited. The rows enter ``G`` and ``Phi^T Y`` at once; ``retrain`` runs
+FALKON's CG from zero on the accumulated system. Guarantee (tested): after any sequence of
+``add`` and ``retrain``, the classifier is the FALKON model of :meth:`training_set` with the
+same centres, to the float32 precision of the kernel rows, and it does not depend on the
+order in which frames were added between two retrains.
+
+Box refinement. :class:`~wsl_gym.detector.refine.BoxRefiner` per class (RoIs with IoU >
+0.6, R-CNN deltas, whitened targets, lambda = 1000, Cholesky), on the normalised features
+projected on their top ``refine_dims`` principal directions of the seed data (the full
+1,328 dims make each class's factorisation ~0.8 GFLOP, too slow to redo at every
+retrain); its incremental updates are exact.
+
+Prediction. Class scores of every proposal, the ``candidates`` best (proposal, class)
+pairs refined by their class's regressor and clipped, per-class NMS 0.3, at most 100
+detections, no score threshold.
+"""
+
+from __future__ import annotations
+
+import copy as _copy
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+
+from wsl_gym.data.boxes import batched_nms, clip_boxes
+from wsl_gym.detector.bank import Detections, FeatureBasis, FrameBank, FrameExamples
+from wsl_gym.detector.falkon import (
+    DEFAULT_JITTER,
+    GaussianKernel,
+    NotFittedError,
+    _precondition,
+    falkon_solve,
+    whiten,
+)
+from wsl_gym.detector.minibootstrap import MinibootstrapConfig
+from wsl_gym.detector.refine import BoxRefiner
+from wsl_gym.metrics import DetectionMetrics, evaluate_detections
+
+__all__ = ["DetectorConfig", "OnlineDetector"]
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Hyper-parameters of :class:`OnlineDetector` (module docstring for their roles).
+
+    ``sigma``, ``penalty``, ``n_centers``, ``maxiter``: FALKON (Gaussian width on the
+    normalised features, lambda, M, CG iterations); ``positive_center_share``: most centres
+    drawn from positives; ``minibootstrap``: its batch size, iterations and thresholds;
+    ``negative_iou``: a RoI below this IoU with every box is background; ``refine_*``: the
+    box refiner (``refine_dims=None`` regresses from all feature dims); ``candidates``,
+    ``nms_iou``, ``max_detections``: prediction; ``seed``: centres and Minibootstrap order.
+    """
+
+    sigma: float = 50.0
+    penalty: float = 1e-4
+    n_centers: int = 1000
+    positive_center_share: float = 0.5
+    maxiter: int = 20
+    minibootstrap: MinibootstrapConfig = field(default_factory=MinibootstrapConfig)
+    negative_iou: float = 0.3
+    refine_min_iou: float = 0.6
+    refine_penalty: float = 1000.0
+    refine_dims: int | None = 256
+    candidates: int = 600
+    nms_iou: float = 0.3
+    max_detections: int = 100
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (self.sigma > 0 and self.penalty > 0):
+            raise ValueError(f"sigma and penalty must be > 0 (found {self.sigma}, "
+                             f"{self.penalty})")
+        for name in ("n_centers", "maxiter", "candidates", "max_detections"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1 (found {getattr(self, name)})")
+        if not 0 <= self.positive_center_share <= 1:
+            raise ValueError(f"positive_center_share must be in [0, 1] "
+                             f"(found {self.positive_center_share})")
+
+
+PCA_ROWS = 10_000
+"""Seed rows (sampled) whose principal directions the refiner's projection keeps."""
+
+
+def _sample_negatives(examples: Sequence[FrameExamples], n: int,
+                      rng: np.random.Generator) -> np.ndarray:
+    """``n`` background candidates drawn without replacement over all frames, in the drawn
+    order (Minibootstrap's batches), as float32; only those rows are read."""
+    counts = np.array([len(e.negative_rois) for e in examples])
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    order = rng.permutation(int(offsets[-1]))[:n]
+    frame = np.searchsorted(offsets, order, side="right") - 1
+    out = np.empty((len(order), examples[0].roi_features.shape[1]), dtype=np.float32)
+    for f in np.unique(frame):
+        pick = np.flatnonzero(frame == f)
+        e = examples[f]
+        out[pick] = e.roi_features[e.negative_rois[order[pick] - offsets[f]]]
+    return out
+
+
+def _targets(labels: np.ndarray, n_negatives: int, n_classes: int) -> np.ndarray:
+    """One-vs-all targets: +1 at the label, -1 elsewhere; background rows all -1."""
+    Y = -np.ones((len(labels) + n_negatives, n_classes))
+    Y[np.arange(len(labels)), labels] = 1.0
+    return Y
+
+
+class OnlineDetector:
+    """FALKON one-vs-all classifiers + RLS box refinement, updated frame by frame.
+
+    ``fit(examples)`` learns the seed model from annotated frames (a sequence of
+    :class:`~wsl_gym.detector.bank.FrameExamples`) and fixes its
+    :class:`~wsl_gym.detector.bank.FeatureBasis`; ``bank(features, frames)`` wraps a split's
+    cached features for it; ``add(examples, mode)`` + ``retrain()`` update it;
+    ``predict(bank, i)`` detects; ``evaluate(bank)`` is the VOC07 mAP; ``copy()`` is a cheap
+    independent snapshot. Learned state: ``basis_``, ``alpha_: (M, k)``, ``refiner_``,
+    ``n_rows_`` (training rows), ``n_negatives_``, ``n_positives_``.
+    """
+
+    def __init__(self, n_classes: int, config: DetectorConfig | None = None) -> None:
+        if not (isinstance(n_classes, int | np.integer) and n_classes >= 1):
+            raise ValueError(f"n_classes must be an integer >= 1 (found {n_classes!r})")
+        self.n_classes = int(n_classes)
+        self.config = config or DetectorConfig()
+
+    # --- seed -------------------------------------------------------------------------
+
+    def fit(self, examples: Sequence[FrameExamples]) -> OnlineDetector:
+        """Learn the seed model from these frames (positives + Minibootstrap negatives)."""
+        cfg = self.config
+        if not examples:
+            raise ValueError("fit needs at least one frame of examples")
+        P = np.concatenate([e.positives for e in examples]).astype(np.float32)
+        labels = np.concatenate([e.positive_labels for e in examples]).astype(np.int64)
+        if len(P) == 0:
+            raise ValueError("the seed frames hold no positive (non-difficult) box")
+        if labels.min() < 0 or labels.max() >= self.n_classes:
+            raise ValueError(f"labels must be in [0, {self.n_classes}) (found "
+                             f"{labels.min()}..{labels.max()})")
+        rng = np.random.default_rng(cfg.seed)
+        mb = cfg.minibootstrap
+        N = _sample_negatives(examples, mb.batch_size * mb.iterations, rng)
+        batches = [np.arange(s, min(s + mb.batch_size, len(N)))
+                   for s in range(0, max(len(N), 1), mb.batch_size)]
+
+        both = np.concatenate([P, N])
+        mean = both.mean(0)
+        centred = both - mean
+        scale = 20.0 / np.sqrt(np.einsum("ij,ij->i", centred, centred)).mean()
+        Pn, Nn = centred[: len(P)] * np.float32(scale), centred[len(P):] * np.float32(scale)
+        n_pos = min(len(Pn), int(cfg.n_centers * cfg.positive_center_share))
+        n_neg = min(len(Nn), cfg.n_centers - n_pos)
+        centers = np.concatenate([Pn[np.sort(rng.choice(len(Pn), n_pos, replace=False))],
+                                  Nn[np.sort(rng.choice(len(Nn), n_neg, replace=False))]])
+        K_MM = GaussianKernel(cfg.sigma).tensor(centers, centers)
+        T, A, _ = _precondition(K_MM, cfg.penalty, DEFAULT_JITTER)
+        projection = None
+        if cfg.refine_dims is not None and cfg.refine_dims < P.shape[1]:
+            Z = centred[rng.choice(len(centred), min(len(centred), PCA_ROWS), replace=False)]
+            Z = torch.from_numpy(Z.astype(np.float64))
+            Z -= Z.mean(0)
+            _, vecs = torch.linalg.eigh(Z.T @ Z)
+            projection = vecs[:, -cfg.refine_dims:].flip(1).numpy()
+        self.basis_ = FeatureBasis(mean, scale, centers, cfg.sigma, T, A, projection)
+
+        M = len(centers)
+        self._gram = torch.zeros(M, M, dtype=torch.float64)
+        self._rhs = torch.zeros(M, self.n_classes, dtype=torch.float64)
+        self.n_rows_ = 0
+        K_pos = self.basis_.kernel_rows_normalised(Pn)
+        self._accumulate(K_pos, _targets(labels, 0, self.n_classes))
+        K_neg = self.basis_.kernel_rows_normalised(Nn)
+        kept = batches[0]
+        self._accumulate(K_neg[kept], _targets(labels[:0], len(kept), self.n_classes))
+        self._solve()
+        for batch in batches[1:]:
+            is_easy = self._max_score(K_neg[kept]) < mb.easy
+            easy, kept = kept[is_easy], kept[~is_easy]
+            hard = batch[self._max_score(K_neg[batch]) > mb.hard]
+            self._accumulate(K_neg[easy], _targets(labels[:0], len(easy), self.n_classes),
+                             sign=-1.0)
+            self._accumulate(K_neg[hard], _targets(labels[:0], len(hard), self.n_classes))
+            kept = np.concatenate([kept, hard])
+            self._solve()
+        self._train_X = [Pn, Nn[kept]]
+        self._train_labels = [labels, np.full(len(kept), -1)]
+        self.n_positives_, self.n_negatives_ = len(Pn), len(kept)
+
+        self.refiner_ = BoxRefiner(penalty=cfg.refine_penalty, min_iou=cfg.refine_min_iou)
+        self._pending_pairs: list[tuple] = []
+        for e in examples:
+            self._queue_pairs(e)
+        if not self._pending_pairs:
+            D = P.shape[1]
+            self._pending_pairs.append((np.zeros((0, D), np.float32), np.zeros((0, 4)),
+                                        np.zeros((0, 4)), np.zeros(0, dtype=np.int64)))
+        self._flush_pairs()
+        return self
+
+    def _accumulate(self, K: np.ndarray, Y: np.ndarray, sign: float = 1.0) -> None:
+        """Add (``sign=-1``: remove) rows with kernel rows ``K`` and targets ``Y``."""
+        if len(K) == 0:
+            return
+        phi = whiten(torch.from_numpy(K).to(torch.float64), self.basis_.T)
+        self._gram.addmm_(phi.T, phi, alpha=sign)
+        self._rhs.addmm_(phi.T, torch.from_numpy(Y), alpha=sign)
+        self.n_rows_ += int(sign) * len(K)
+
+    def _solve(self) -> None:
+        cfg = self.config
+        gram = (self._gram + self._gram.T) / 2
+        alpha, _ = falkon_solve(gram.__matmul__, self._rhs, self.n_rows_, cfg.penalty,
+                                self.basis_.T, self.basis_.A, cfg.maxiter)
+        self.alpha_ = alpha
+        self._alpha32 = alpha.astype(np.float32)
+        self._dirty = False
+
+    def _max_score(self, K: np.ndarray) -> np.ndarray:
+        return (K @ self._alpha32).max(1, initial=-np.inf) if len(K) else np.zeros(0)
+
+    # --- updates ----------------------------------------------------------------------
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "alpha_"):
+            raise NotFittedError("This OnlineDetector is not fitted yet; call fit(examples)")
+
+    def add(self, examples: FrameExamples,
+            mode: Literal["all", "positives"] = "all") -> OnlineDetector:
+        """Add one frame's examples (module docstring: the incremental rule); call
+        :meth:`retrain` to update the model. ``mode="positives"`` ignores its negatives."""
+        self._check_fitted()
+        if mode not in ("all", "positives"):
+            raise ValueError(f"mode must be 'all' or 'positives' (found {mode!r})")
+        labels = np.asarray(examples.positive_labels, dtype=np.int64)
+        if len(labels) and (labels.min() < 0 or labels.max() >= self.n_classes):
+            raise ValueError(f"positive labels must be in [0, {self.n_classes})")
+        b = self.basis_
+        K_pos = examples.positive_rows(b) if len(labels) else np.zeros((0, b.n_centers))
+        rows_K, rows_X = [K_pos], [b.normalise(examples.positives)]
+        n_neg = 0
+        if mode == "all" and len(examples.negative_rois):
+            K_neg = examples.negative_rows(b)
+            hard = np.flatnonzero(self._max_score(K_neg) > self.config.minibootstrap.hard)
+            rows_K.append(K_neg[hard])
+            rows_X.append(b.normalise(examples.roi_features[examples.negative_rois[hard]]))
+            n_neg = len(hard)
+        if len(labels) + n_neg:
+            K = np.concatenate(rows_K)
+            self._accumulate(K, _targets(labels, n_neg, self.n_classes))
+            self._train_X = [*self._train_X, np.concatenate(rows_X)]
+            self._train_labels = [*self._train_labels, labels, np.full(n_neg, -1)]
+            self.n_positives_ += len(labels)
+            self.n_negatives_ += n_neg
+            self._dirty = True
+        self._queue_pairs(examples)
+        return self
+
+    def _queue_pairs(self, e: FrameExamples) -> None:
+        if len(e.refine_labels):
+            self._pending_pairs.append((e.roi_features[e.refine_rois],
+                                        e.roi_boxes[e.refine_rois], e.refine_targets,
+                                        e.refine_labels))
+
+    def _flush_pairs(self) -> None:
+        if self._pending_pairs:
+            X, B, G, L = (np.concatenate(parts) for parts in zip(*self._pending_pairs,
+                                                                strict=True))
+            self.refiner_.partial_fit(self.basis_.refine_features(X), B, G, L,
+                                      self.n_classes)
+            self._pending_pairs = []
+
+    def retrain(self) -> OnlineDetector:
+        """Solve the classifiers and refiners for everything added so far."""
+        self._check_fitted()
+        if self._dirty:
+            self._solve()
+        self._flush_pairs()
+        return self
+
+    def training_set(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(X: (n, D) normalised features, Y: (n, k) targets)`` the classifier solves."""
+        self._check_fitted()
+        X = np.concatenate(self._train_X)
+        labels = np.concatenate(self._train_labels)
+        Y = -np.ones((len(labels), self.n_classes))
+        pos = labels >= 0
+        Y[np.flatnonzero(pos), labels[pos]] = 1.0
+        return X, Y
+
+    def copy(self) -> OnlineDetector:
+        """An independent snapshot (the basis and the stored rows are shared, read-only)."""
+        self._check_fitted()
+        new = _copy.copy(self)
+        new._gram, new._rhs = self._gram.clone(), self._rhs.clone()
+        new._train_X, new._train_labels = list(self._train_X), list(self._train_labels)
+        new._pending_pairs = list(self._pending_pairs)
+        new.refiner_ = self.refiner_.copy()
+        return new
+
+    # --- prediction -------------------------------------------------------------------
+
+    def bank(self, features, frames) -> FrameBank:
+        """A :class:`FrameBank` of a split's cached features for this detector's basis."""
+        self._check_fitted()
+        return FrameBank(features, frames, self.basis_, self.config.negative_iou,
+                         self.config.refine_min_iou)
+
+    def scores(self, bank: FrameBank, i: int) -> np.ndarray:
+        """Class scores ``(P_i, k)`` float32 of frame ``i``'s proposals."""
+        self._check_bank(bank)
+        return bank.kernel(i) @ self._alpha32
+
+    def _check_bank(self, bank: FrameBank) -> None:
+        self._check_fitted()
+        if bank.basis is not self.basis_:
+            raise ValueError("this FrameBank was made for another seed model; make it with "
+                             "detector.bank(features, frames)")
+
+    def predict(self, bank: FrameBank, i: int) -> Detections:
+        """Detections of frame ``i`` (module docstring: refinement, NMS, at most 100)."""
+        cfg = self.config
+        S = self.scores(bank, i)
+        boxes, _ = bank.proposals(i)
+        flat = S.reshape(-1)
+        n = min(cfg.candidates, len(flat))
+        top = np.argpartition(-flat, n - 1)[:n] if n < len(flat) else np.arange(len(flat))
+        rois, labels = np.divmod(top, self.n_classes)
+        frame = bank.frames[i]
+        refined = self.refiner_.predict(bank.refine_features(i)[rois], boxes[rois], labels)
+        refined = clip_boxes(refined, frame.width, frame.height)
+        scores = flat[top].astype(np.float64)
+        keep = batched_nms(refined, scores, labels, cfg.nms_iou)[: cfg.max_detections]
+        return Detections(refined[keep], scores[keep], labels[keep], rois[keep])
+
+    def evaluate(self, bank: FrameBank, use_07_metric: bool = True) -> DetectionMetrics:
+        """VOC mAP at IoU 0.5 of this detector on every frame of ``bank``."""
+        dets = [self.predict(bank, i).as_dict() for i in range(len(bank))]
+        gt = [{"boxes": f.boxes, "labels": f.labels, "difficult": f.difficult}
+              for f in bank.frames]
+        return evaluate_detections(dets, gt, use_07_metric=use_07_metric)
