@@ -3,11 +3,13 @@ gives exit code 2 and a message naming the culprit."""
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from wsl_gym.cli import build_parser, main
 
-SUBCOMMANDS = ["make-scenario", "show-scenario", "train-rpn", "prepare", "demo"]
+SUBCOMMANDS = ["make-scenario", "show-scenario", "train-rpn", "prepare", "seed", "demo"]
 
 
 def test_every_subcommand_is_listed():
@@ -38,3 +40,20 @@ def test_bad_input_exits_2_naming_the_culprit(tmp_path, capsys):
     assert "nowhere/scenario.json" in capsys.readouterr().err
     assert main(["make-scenario", "huge", "--out", str(tmp_path / "x")]) == 2
     assert "unknown preset 'huge'" in capsys.readouterr().err
+
+
+def test_seed_prints_and_writes_the_figures(tiny_features, tmp_path, capsys):
+    scenario, _ = tiny_features
+    out = tmp_path / "seed.json"
+    assert main(["seed", str(scenario.root), "--seeds", "0", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "seed   test mAP" in text and "oracle test mAP" in text
+    figures = json.loads(out.read_text())
+    run = figures["runs"][0]
+    assert 0 <= run["seed_map_test"] <= 1 and run["oracle_map_test"] > run["seed_map_test"]
+    assert figures["summary"]["seed_map_test"]["std"] == 0.0
+
+
+def test_seed_without_features_says_what_to_run(tiny_dir, capsys):
+    assert main(["seed", str(tiny_dir)]) == 2
+    assert "wsl-gym prepare" in capsys.readouterr().err

@@ -1,3 +1,13 @@
 """wsl-gym: a Gymnasium environment for learning what a robot should ask a human to label."""
 
 __version__ = "0.1.0"
+
+from gymnasium.envs.registration import register
+
+ENV_IDS = ("wsl_gym/StreamLabeling-v0", "wsl_gym/StreamLabelingSmallShift-v0")
+"""The registered environment ids (large-shift and small-shift presets by default)."""
+
+register(id=ENV_IDS[0], entry_point="wsl_gym.envs.stream_labeling:StreamLabelingEnv",
+         kwargs={"scenario": "large-shift"})
+register(id=ENV_IDS[1], entry_point="wsl_gym.envs.stream_labeling:StreamLabelingEnv",
+         kwargs={"scenario": "small-shift"})

@@ -11,6 +11,10 @@ from pathlib import Path
 DEFAULT_SCENARIO_DIR = Path("scenarios")
 
 
+class ExpectedError(RuntimeError):
+    """Errors a subcommand reports as a message with exit code 2 (e.g. a missing cache)."""
+
+
 def _cmd_make_scenario(args: argparse.Namespace) -> int:
     from wsl_gym.data.synthetic import get_preset, make_scenario
 
@@ -41,10 +45,11 @@ def _cmd_show_scenario(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     import torch
 
-    from wsl_gym._io import atomic_write_png
+    from wsl_gym._io import atomic_write_json, atomic_write_png
     from wsl_gym.data import load_scenario
     from wsl_gym.data.inspect import contact_sheet, format_stats, split_stats
     from wsl_gym.data.synthetic import make_scenario
+    from wsl_gym.detector.figures import format_seed_figures, seed_figures
     from wsl_gym.features.cache import load_features, prepare_features
 
     torch.set_num_threads(args.jobs)
@@ -52,18 +57,24 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     root = out / "scenarios" / args.preset
     start = time.perf_counter()
     make_scenario(args.preset, root, seed=args.seed, n_jobs=args.jobs)
-    print(f"[1/3] scenario {args.preset!r} ready in {root} ({time.perf_counter() - start:.1f} s)")
+    print(f"[1/4] scenario {args.preset!r} ready in {root} ({time.perf_counter() - start:.1f} s)")
     scenario = load_scenario(root)
     print(format_stats(scenario, split_stats(scenario)))
     sheet = out / f"sheet_{args.preset}.png"
     atomic_write_png(sheet, contact_sheet(scenario))
-    print(f"[2/3] contact sheet written to {sheet}")
+    print(f"[2/4] contact sheet written to {sheet}")
     start = time.perf_counter()
     prepare_features(scenario)
     feats = load_features(scenario)
     dim = feats["labeled"].roi_features.shape[-1]
-    print(f"[3/3] features ready in {root / 'features'} ({time.perf_counter() - start:.1f} s; "
+    print(f"[3/4] features ready in {root / 'features'} ({time.perf_counter() - start:.1f} s; "
           f"{feats['labeled'].roi_features.shape[1]} proposals x {dim} dims per image)")
+    start = time.perf_counter()
+    figures = seed_figures(root, seeds=[0])
+    atomic_write_json(out / f"seed_{args.preset}.json", figures)
+    print(f"[4/4] seed and oracle detectors ({time.perf_counter() - start:.1f} s; figures in "
+          f"{out / f'seed_{args.preset}.json'})")
+    print(format_seed_figures(figures))
     return 0
 
 
@@ -135,9 +146,13 @@ def _cmd_seed(args: argparse.Namespace) -> int:
 
     from wsl_gym._io import atomic_write_json
     from wsl_gym.detector.figures import format_seed_figures, seed_figures
+    from wsl_gym.features.cache import CacheError
 
     torch.set_num_threads(args.threads)
-    figures = seed_figures(args.scenario_dir, seeds=args.seeds)
+    try:
+        figures = seed_figures(args.scenario_dir, seeds=args.seeds)
+    except CacheError as error:
+        raise ExpectedError(str(error)) from error
     print(format_seed_figures(figures))
     if args.json:
         atomic_write_json(args.json, figures)
@@ -232,7 +247,8 @@ def build_parser() -> argparse.ArgumentParser:
         "demo",
         help="the main job on the built-in synthetic scenario",
         description="Make the default scenario (cached), draw its contact "
-        "sheet, print its statistics and prepare its feature cache.",
+        "sheet, print its statistics, prepare its feature cache, fit the seed detector "
+        "and print its seed and oracle test mAP.",
     )
     p.add_argument("--preset", default="large-shift", help="scenario preset (default large-shift)")
     p.add_argument("--seed", type=int, default=0, help="rendering seed")
@@ -247,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, OSError) as error:
+    except (ValueError, OSError, ExpectedError) as error:
         print(f"wsl-gym {args.command}: error: {error}", file=sys.stderr)
         return 2
 

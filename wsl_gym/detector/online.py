@@ -77,8 +77,8 @@ class DetectorConfig:
     ``nms_iou``, ``max_detections``: prediction; ``seed``: centres and Minibootstrap order.
     """
 
-    sigma: float = 50.0
-    penalty: float = 1e-4
+    sigma: float = 30.0
+    penalty: float = 1e-5
     n_centers: int = 1000
     positive_center_share: float = 0.5
     maxiter: int = 20
@@ -336,6 +336,19 @@ class OnlineDetector:
         self._check_bank(bank)
         return bank.kernel(i) @ self._alpha32
 
+    def score_rows(self, kernel_rows: np.ndarray) -> np.ndarray:
+        """Class scores ``(n, k)`` float32 from kernel rows ``(n, M)`` against ``basis_``."""
+        self._check_fitted()
+        return kernel_rows @ self._alpha32
+
+    def refine(self, features: np.ndarray, boxes: np.ndarray, label: int, width: int,
+               height: int) -> np.ndarray:
+        """Boxes ``(n, 4)`` moved by class ``label``'s regressor and clipped to the image."""
+        self._check_fitted()
+        refined = self.refiner_.predict(self.basis_.refine_features(features), boxes,
+                                        np.full(len(boxes), label))
+        return clip_boxes(refined, width, height)
+
     def _check_bank(self, bank: FrameBank) -> None:
         self._check_fitted()
         if bank.basis is not self.basis_:
@@ -355,7 +368,7 @@ class OnlineDetector:
         refined = self.refiner_.predict(bank.refine_features(i)[rois], boxes[rois], labels)
         refined = clip_boxes(refined, frame.width, frame.height)
         scores = flat[top].astype(np.float64)
-        keep = batched_nms(refined, scores, labels, cfg.nms_iou)[: cfg.max_detections]
+        keep = batched_nms(refined, scores, labels, cfg.nms_iou, cfg.max_detections)
         return Detections(refined[keep], scores[keep], labels[keep], rois[keep])
 
     def evaluate(self, bank: FrameBank, use_07_metric: bool = True) -> DetectionMetrics:

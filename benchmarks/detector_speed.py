@@ -1,0 +1,117 @@
+"""Time the on-line detector on a prepared scenario (default ``scenarios/large-shift``).
+
+Figures and goals (issue 4), each with the ratio to a reference timed in the same run:
+
+- seed fit on the labeled split (goal <= 10 s); reference: one plain ``Falkon.fit`` on the
+  seed's final training set with the same centres (what a single refit costs);
+- ``add`` of 50 stream frames (queries) + ``retrain`` (goal <= 50 ms); reference: a refit
+  from scratch with the same centres on the same rows (``Falkon.fit``, Gram route);
+- ``predict`` of one frame from its cached kernel rows (goal <= 1 ms); reference: the same
+  prediction with its kernel rows computed on the spot;
+- validation mAP over the val split (~200 frames, goal <= 50 ms); reference: the same loop
+  with kernel rows computed on the spot.
+
+The banks' kernel rows are computed once before the timed loops (the env does this once
+per scenario); that one-off cost is printed too.
+
+    python benchmarks/detector_speed.py [SCENARIO_DIR] [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from wsl_gym.data import load_scenario
+from wsl_gym.detector import Falkon
+from wsl_gym.detector.bank import FrameBank
+from wsl_gym.detector.protocol import seed_detector
+from wsl_gym.features.cache import load_features
+from wsl_gym.metrics import evaluate_detections
+
+
+def timed(fn, repeat: int = 1) -> tuple[float, object]:
+    """Best wall time of ``repeat`` calls and the last result."""
+    best, out = float("inf"), None
+    for _ in range(repeat):
+        start = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - start)
+    return best, out
+
+
+class OnTheSpot(FrameBank):
+    """A bank that recomputes kernel rows at every call (the reference)."""
+
+    def kernel(self, i: int) -> np.ndarray:
+        return self.basis.kernel_rows(self.proposals(i)[1])
+
+    def refine_features(self, i: int) -> np.ndarray:
+        return self.basis.refine_features(self.proposals(i)[1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("scenario_dir", nargs="?", type=Path,
+                        default=Path("scenarios/large-shift"))
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    scenario = load_scenario(args.scenario_dir)
+    feats = load_features(scenario)
+
+    t_fit, det = timed(lambda: seed_detector(scenario, feats))
+    X, Y = det.training_set()
+    cfg = det.config
+    t_ref, _ = timed(lambda: Falkon(cfg.sigma, penalty=cfg.penalty, maxiter=cfg.maxiter,
+                                    solver="gram").fit(X, Y, centers=det.basis_.centers))
+    print(f"seed fit: {t_fit:.2f} s (goal 10 s) on {len(scenario.labeled)} frames, "
+          f"{det.n_rows_} training rows; one plain FALKON refit of those rows {t_ref:.2f} s "
+          f"(ratio {t_fit / t_ref:.2f})")
+
+    stream = det.bank(feats["stream"], scenario.stream)
+    val = det.bank(feats["val"], scenario.val)
+    t_bank, _ = timed(lambda: (stream.precompute(), val.precompute()))
+    print(f"kernel rows of stream + val ({len(stream) + len(val)} frames), once: {t_bank:.1f} s")
+
+    frames = range(50)
+    examples = [stream.ground_truth(i) for i in frames]
+
+    def add_and_retrain():
+        new = det.copy()
+        for e in examples:
+            new.add(e)
+        return new.retrain()
+
+    t_add, updated = timed(add_and_retrain, repeat=5)
+    X2, Y2 = updated.training_set()
+    t_refit, _ = timed(lambda: Falkon(cfg.sigma, penalty=cfg.penalty, maxiter=cfg.maxiter,
+                                      solver="gram").fit(X2, Y2, centers=det.basis_.centers))
+    print(f"add 50 frames + retrain: {t_add * 1e3:.1f} ms (goal 50 ms; copy included); refit "
+          f"from scratch {t_refit * 1e3:.0f} ms (ratio {t_add / t_refit:.3f})")
+
+    n = 200
+    t_pred, _ = timed(lambda: [det.predict(stream, i) for i in range(n)], repeat=3)
+    spot = OnTheSpot(feats["stream"], scenario.stream, det.basis_)
+    t_spot, _ = timed(lambda: [det.predict(spot, i) for i in range(20)])
+    per_frame, per_frame_spot = t_pred / n, t_spot / 20
+    print(f"predict: {per_frame * 1e3:.2f} ms per frame (goal 1 ms); with kernel rows "
+          f"computed on the spot {per_frame_spot * 1e3:.1f} ms "
+          f"(ratio {per_frame / per_frame_spot:.3f})")
+
+    t_val, metrics = timed(lambda: det.evaluate(val), repeat=3)
+    gt = scenario.annotations("val")
+    val_spot = OnTheSpot(feats["val"], scenario.val, det.basis_)
+    t_val_spot, _ = timed(lambda: evaluate_detections(
+        [det.predict(val_spot, i).as_dict() for i in range(len(val_spot))], gt))
+    print(f"val mAP of {len(val)} frames: {t_val * 1e3:.0f} ms (goal 50 ms), mAP "
+          f"{metrics.map:.3f}; with kernel rows on the spot {t_val_spot * 1e3:.0f} ms "
+          f"(ratio {t_val / t_val_spot:.3f})")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,62 @@
+"""Steps per second of StreamLabelingEnv under a random policy, amortised over episodes.
+
+Runs ``--episodes`` whole episodes (retrains and CIV included) on a scenario (default
+``large-shift``) after one warm-up episode (the first pass computes the stream's kernel
+rows and fills the CIV cache: its time is printed separately). Reference in the same
+process: the skip-only policy (no retrains, no labels), the floor of the env's per-step
+cost. Goal: >= 500 steps/s.
+
+    python benchmarks/env_speed.py [--scenario large-shift] [--episodes 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import wsl_gym
+
+
+def run(env: gym.Env, policy: str, seed: int) -> tuple[int, float]:
+    rng = np.random.default_rng(seed)
+    start = time.perf_counter()
+    env.reset(seed=seed)
+    steps, done = 0, False
+    while not done:
+        mask = env.unwrapped.action_masks()
+        action = 0 if policy == "skip" else int(rng.choice(np.flatnonzero(mask)))
+        _, _, done, _, _ = env.step(action)
+        steps += 1
+    return steps, time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--scenario", default="large-shift")
+    parser.add_argument("--episodes", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    start = time.perf_counter()
+    env = gym.make(wsl_gym.ENV_IDS[0], scenario=args.scenario)
+    print(f"make: {time.perf_counter() - start:.1f} s")
+    steps, seconds = run(env, "random", 0)
+    print(f"warm-up episode: {steps} steps in {seconds:.1f} s ({steps / seconds:.0f} steps/s)")
+    total_steps = total_seconds = 0.0
+    for k in range(args.episodes):
+        steps, seconds = run(env, "random", k + 1)
+        total_steps += steps
+        total_seconds += seconds
+    rate = total_steps / total_seconds
+    steps, seconds = run(env, "skip", 99)
+    floor = steps / seconds
+    print(f"random policy: {rate:.0f} steps/s over {args.episodes} episodes (goal 500); "
+          f"skip-only {floor:.0f} steps/s (ratio {rate / floor:.2f})")
+
+
+if __name__ == "__main__":
+    main()

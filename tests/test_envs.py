@@ -1,0 +1,164 @@
+"""StreamLabelingEnv under check_env, SB3, determinism, pickling, rendering and bad input."""
+
+from __future__ import annotations
+
+import copy
+import functools
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+import wsl_gym
+from wsl_gym.envs import Action, StreamLabelingEnv
+
+SETTINGS = {"budget": 5, "retrain_every": 10, "window": 30}
+
+
+@pytest.fixture(scope="module")
+def root(tiny_features):
+    return tiny_features[0].root
+
+
+def make(root, **kwargs):
+    return gym.make(wsl_gym.ENV_IDS[0], scenario=root, **{**SETTINGS, **kwargs})
+
+
+def rollout(env, actions, seed=0):
+    obs, info = env.reset(seed=seed)
+    out = [(obs, 0.0, info)]
+    for a in actions:
+        obs, reward, terminated, truncated, info = env.step(a)
+        out.append((obs, reward, info))
+        if terminated or truncated:
+            break
+    return out
+
+
+@pytest.mark.parametrize("env_id", wsl_gym.ENV_IDS)
+def test_registered_ids_pass_both_checkers(env_id, root):
+    env = gym.make(env_id, scenario=root, **SETTINGS)
+    check_env(env.unwrapped, skip_render_check=False)
+    sb3_check_env(env.unwrapped, warn=True)
+    assert env.observation_space.dtype == np.float32
+
+
+def test_same_seed_same_actions_same_everything(root):
+    actions = [0, 1, 2, 0, 2, 1] * 6
+    a = rollout(make(root), actions, seed=3)
+    b = rollout(make(root), actions, seed=3)
+    assert len(a) == len(b)
+    for (oa, ra, ia), (ob, rb, ib) in zip(a, b, strict=True):
+        np.testing.assert_array_equal(oa, ob)
+        assert ra == rb and ia == ib
+
+
+def test_rewards_telescope_to_the_final_gain_minus_costs(root):
+    env = make(root, label_cost=0.3, reward_scale=10.0)
+    rng = np.random.default_rng(0)
+    obs, info = env.reset(seed=1)
+    total, terminated = 0.0, False
+    while not terminated:
+        obs, reward, terminated, _, info = env.step(int(rng.integers(3)))
+        total += reward
+    seed_map = env.unwrapped._seed_map_val
+    expected = 10.0 * (info["map_val"] - seed_map) - 0.3 * info["queries_used"]
+    assert total == pytest.approx(expected, abs=1e-9)
+    assert 0.0 <= info["map_test"] <= 1.0
+    assert info["queries_used"] <= SETTINGS["budget"]
+
+
+def test_budget_masks_and_invalid_queries(root):
+    env = make(root, budget=2)
+    env.reset(seed=0)
+    u = env.unwrapped
+    assert u.action_masks().tolist() == [True, True, True]
+    for _ in range(2):
+        _, reward, _, _, info = env.step(Action.QUERY)
+        assert not info["invalid_action"]
+    assert u.action_masks().tolist() == [True, False, True]
+    _, _, _, _, info = env.step(Action.QUERY)
+    assert info["invalid_action"] and info["queries_used"] == 2 and info["budget_left"] == 0
+
+
+def test_bad_actions_raise(root):
+    env = make(root)
+    env.reset(seed=0)
+    for bad in (3, -1, 1.5, "1", np.array([0, 1])):
+        with pytest.raises(ValueError, match="action"):
+            env.step(bad)
+    env.step(np.int64(0))  # numpy integers are fine
+
+
+def test_bad_scenarios_are_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        gym.make(wsl_gym.ENV_IDS[0], scenario=tmp_path / "nowhere")
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "scenario.json").write_text("{not json")
+    with pytest.raises(Exception, match="scenario.json"):
+        gym.make(wsl_gym.ENV_IDS[0], scenario=broken)
+    with pytest.raises(TypeError, match="unknown StreamLabelingEnv settings"):
+        gym.make(wsl_gym.ENV_IDS[0], scenario=tmp_path, bugdet=3)
+
+
+def test_pickle_and_deepcopy_continue_the_same_episode(root):
+    env = make(root).unwrapped
+    env.reset(seed=2)
+    for a in (1, 2, 0, 1):
+        env.step(a)
+    clones = [pickle.loads(pickle.dumps(env)), copy.deepcopy(env)]
+    expected = [env.step(a) for a in (2, 1, 0)]
+    for clone in clones:
+        got = [clone.step(a) for a in (2, 1, 0)]
+        for (o1, r1, *_), (o2, r2, *_) in zip(expected, got, strict=True):
+            np.testing.assert_array_equal(o1, o2)
+            assert r1 == r2
+
+
+def test_vectorised_envs(root):
+    factory = functools.partial(make, root)
+    for vec in (DummyVecEnv([factory, factory]),
+                SubprocVecEnv([factory, factory], start_method="forkserver")):
+        vec.seed(0)
+        obs = vec.reset()
+        assert obs.shape == (2, 11)
+        for _ in range(12):
+            obs, rewards, dones, infos = vec.step(np.array([0, 2]))
+        assert np.isfinite(rewards).all()
+        masks = vec.env_method("action_masks")
+        assert len(masks) == 2
+        vec.close()
+
+
+def test_render_shows_the_frame(root):
+    env = make(root, render_mode="rgb_array")
+    env.reset(seed=0)
+    image = env.render()
+    frame = env.unwrapped.scenario.stream[env.unwrapped._frames[0]]
+    assert image.shape == (frame.height, frame.width, 3) and image.dtype == np.uint8
+
+
+def test_pool_is_read_only_and_covers_the_stream(root):
+    env = make(root).unwrapped
+    pool = env.pool()
+    assert len(pool.seed_max_scores) == len(env.scenario.stream)
+    with pytest.raises(ValueError):
+        pool.image_features[0, 0] = 1.0
+
+
+def test_query_teaches_the_detector(root):
+    """Querying every frame of the window ends above the seed (the oracle direction)."""
+    env = make(root, budget=30, retrain_every=30, label_cost=0.0)
+    env.reset(seed=0, options={"start": 0})
+    total, terminated = 0.0, False
+    while not terminated:
+        _, reward, terminated, _, info = env.step(Action.QUERY)
+        total += reward
+    assert info["map_val"] > env.unwrapped._seed_map_val
+    assert total > 0
+    assert isinstance(env.unwrapped, StreamLabelingEnv)

@@ -1,0 +1,10 @@
+"""Gymnasium environments: StreamLabelingEnv and its registered ids."""
+
+from wsl_gym.envs.stream_labeling import (
+    Action,
+    StreamLabelingConfig,
+    StreamLabelingEnv,
+    StreamPool,
+)
+
+__all__ = ["Action", "StreamLabelingConfig", "StreamLabelingEnv", "StreamPool"]

@@ -1,0 +1,72 @@
+"""What an environment needs on disk, made on first use and cached: scenario, features, seed.
+
+``resolve_scenario("tiny")`` renders a preset into ``$WSL_GYM_HOME/scenarios/<preset>``
+(default ``~/.cache/wsl-gym``) unless it is there and intact; a path is used as is.
+``load_assets`` prepares the feature cache when needed and fits the seed detector, whose
+pickle is cached beside the features under a name derived from the detector config and
+the feature fingerprint (temp file + rename).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pickle
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from wsl_gym._io import atomic_write_bytes
+from wsl_gym.data import Scenario, load_scenario
+from wsl_gym.data.synthetic import make_scenario
+from wsl_gym.data.synthetic.presets import PRESETS
+from wsl_gym.detector.online import DetectorConfig, OnlineDetector
+from wsl_gym.detector.protocol import seed_detector
+from wsl_gym.features.cache import SplitFeatures, load_features, prepare_features
+
+__all__ = ["Assets", "home", "load_assets", "resolve_scenario"]
+
+
+def home() -> Path:
+    """Where presets are rendered: ``$WSL_GYM_HOME`` or ``~/.cache/wsl-gym``."""
+    return Path(os.environ.get("WSL_GYM_HOME", "~/.cache/wsl-gym")).expanduser()
+
+
+def resolve_scenario(scenario: str | Path) -> Path:
+    """A scenario directory: a preset name is rendered (once) under :func:`home`."""
+    if isinstance(scenario, str) and scenario in PRESETS:
+        return make_scenario(scenario, home() / "scenarios" / scenario, progress=False)
+    path = Path(scenario)
+    if not (path / "scenario.json").exists():
+        raise FileNotFoundError(f"scenario {str(scenario)!r} is neither a preset "
+                                f"({', '.join(sorted(PRESETS))}) nor a directory with a "
+                                f"scenario.json")
+    return path
+
+
+@dataclass
+class Assets:
+    """A scenario with its loaded features and its fitted seed detector."""
+
+    scenario: Scenario
+    features: dict[str, SplitFeatures]
+    seed: OnlineDetector
+
+
+def load_assets(scenario: str | Path, config: DetectorConfig) -> Assets:
+    """Scenario, features (prepared if missing) and seed detector (fitted once, cached)."""
+    root = resolve_scenario(scenario)
+    loaded = load_scenario(root)
+    prepare_features(loaded, progress=False)
+    features = load_features(loaded)
+    manifest = json.loads((root / "features" / "manifest.json").read_text())
+    key = hashlib.sha256(json.dumps([asdict(config), manifest], sort_keys=True,
+                                    default=str).encode()).hexdigest()[:16]
+    path = root / "features" / f"seed-detector-{key}.pkl"
+    if path.exists():
+        with open(path, "rb") as f:
+            detector = pickle.load(f)
+    else:
+        detector = seed_detector(loaded, features, config)
+        atomic_write_bytes(path, pickle.dumps(detector, protocol=pickle.HIGHEST_PROTOCOL))
+    return Assets(loaded, features, detector)

@@ -1,0 +1,364 @@
+"""StreamLabelingEnv: skip, query or pseudo-label each frame of a robot's stream."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields, replace
+from enum import IntEnum
+from pathlib import Path
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from wsl_gym.data.images import read_image
+from wsl_gym.data.inspect import draw_boxes
+from wsl_gym.detector.online import DetectorConfig
+from wsl_gym.envs.assets import load_assets
+from wsl_gym.scoring.civ import CIVConfig, CrossImageValidator
+
+__all__ = ["Action", "StreamLabelingConfig", "StreamLabelingEnv", "StreamPool"]
+
+
+class Action(IntEnum):
+    """The three actions: ``SKIP`` (0) leaves the frame unlabeled; ``QUERY`` (1) asks the
+    human (the oracle's ground truth is added, one unit of budget); ``PSEUDO_LABEL`` (2)
+    adds the detector's own detections >= ``score_threshold`` as labels."""
+
+    SKIP = 0
+    QUERY = 1
+    PSEUDO_LABEL = 2
+
+
+@dataclass(frozen=True)
+class StreamLabelingConfig:
+    """Every setting of :class:`StreamLabelingEnv`; ``gym.make(id, **kwargs)`` overrides.
+
+    ``budget``: queries per episode. ``label_cost``: reward charged per query.
+    ``reward_scale``: multiplies the val mAP gain (100: reward in mAP points).
+    ``pseudo_label``: ``"positives"`` adds only the confident detections (the paper's SS
+    positives-only), ``"all"`` also the frame's background RoIs as negatives (SS baseline).
+    ``retrain_every``: frames between retrains (and one at the end of the episode).
+    ``window``: frames per episode (``None``: the whole stream; else a window whose start
+    ``reset`` draws). ``score_threshold``: a detection counts (pseudo-labels, CIV, the
+    AL-candidate flag) at this score (the paper's 0.5). ``seed``: detector centres and CIV
+    trials. ``detector``, ``civ``: their configs.
+    """
+
+    budget: int = 20
+    label_cost: float = 0.1
+    reward_scale: float = 100.0
+    pseudo_label: Literal["positives", "all"] = "positives"
+    retrain_every: int = 50
+    window: int | None = None
+    score_threshold: float = 0.5
+    seed: int = 0
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    civ: CIVConfig = field(default_factory=CIVConfig)
+
+    def __post_init__(self) -> None:
+        if self.budget < 0:
+            raise ValueError(f"budget must be >= 0 (found {self.budget})")
+        if self.retrain_every < 1:
+            raise ValueError(f"retrain_every must be >= 1 (found {self.retrain_every})")
+        if self.pseudo_label not in ("positives", "all"):
+            raise ValueError(f"pseudo_label must be 'positives' or 'all' "
+                             f"(found {self.pseudo_label!r})")
+        if self.window is not None and self.window < 1:
+            raise ValueError(f"window must be >= 1 or None (found {self.window})")
+
+
+@dataclass(frozen=True)
+class StreamPool:
+    """Read-only view of the whole stream for pool-based baselines: ``image_features:
+    (N, F)`` float32 (global image descriptors), ``seed_max_scores: (N,)`` (the seed
+    model's top detection score per frame), ``frame_ids``."""
+
+    image_features: np.ndarray
+    seed_max_scores: np.ndarray
+    frame_ids: tuple[str, ...]
+
+
+OBSERVATION_NAMES = (
+    "max_score", "mean_top5_score", "n_confident", "class_entropy", "civ_score",
+    "civ_passed", "al_candidate", "novelty", "since_last_query", "budget_left", "progress",
+)
+_LOW = np.array([-2, -2, 0, 0, 0, 0, 0, 0, 0, 0, 0], dtype=np.float32)
+_HIGH = np.array([2, 2, 1, 1, 2, 1, 1, 1, 1, 1, 1], dtype=np.float32)
+MAX_CONFIDENT = 10
+
+
+class StreamLabelingEnv(gym.Env):
+    """One pass over a robot's table-top stream; per frame: skip, query or pseudo-label.
+
+    The detector behind it is the paper's (FALKON + Minibootstrap + RLS refinement on
+    frozen RoI features), reset to the seed model (fitted on the labeled handheld split)
+    at every episode.
+
+    **Action space** ``Discrete(3)``, see :class:`Action`. A query with no budget left is
+    treated as a skip and flagged ``info["invalid_action"] = True``; ``action_masks()``
+    hides it (sb3-contrib's MaskablePPO convention). An action outside the space raises.
+
+    **Observation** ``Box(11,)`` float32, all from what the robot knows at that moment:
+
+    ====  ==================  =========================================================
+    idx   name                meaning (bounds)
+    ====  ==================  =========================================================
+    0     max_score           top detection score of the frame (clipped to [-2, 2])
+    1     mean_top5_score     mean of its 5 best detection scores ([-2, 2])
+    2     n_confident         detections >= score_threshold, / 10, clipped ([0, 1])
+    3     class_entropy       entropy of the classes of its 5 best detections / log 5
+    4     civ_score           CIV score of the confident detections ([0, 2]; 0 if none)
+    5     civ_passed          1 if there are confident detections and all pass CIV
+    6     al_candidate        1 if no detection reaches score_threshold
+    7     novelty             1 - max cosine similarity of the frame's image feature to
+                              the frames queried so far (1 before the first query)
+    8     since_last_query    frames since the last query / episode length ([0, 1])
+    9     budget_left         budget left / budget (0 with a zero budget)
+    10    progress            frames seen / episode length
+    ====  ==================  =========================================================
+
+    **Reward** at each retrain (every ``retrain_every`` frames and at the episode's end,
+    when something was added since the last one): ``reward_scale * (mAP_val after -
+    mAP_val before)``; ``- label_cost`` at each query. Over an episode the rewards sum to
+    ``reward_scale * (final val mAP - seed val mAP) - label_cost * queries``.
+
+    **Episode end**: ``terminated`` after the last frame of the stream (or window); the
+    env never truncates (wrap it in ``TimeLimit`` for that).
+
+    **info** every step: ``frame_index``, ``map_val``, ``queries_used``, ``budget_left``,
+    ``pseudo_labeled``, ``ap_gain`` (the mAP part of this step's reward, unscaled),
+    ``invalid_action``, ``civ_passed``; at the end also ``map_test``.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+
+    def __init__(self, scenario: str | Path = "large-shift", render_mode: str | None = None,
+                 **overrides: Any) -> None:
+        names = {f.name for f in fields(StreamLabelingConfig)}
+        unknown = sorted(set(overrides) - names)
+        if unknown:
+            raise TypeError(f"unknown StreamLabelingEnv settings {unknown}; the settings are "
+                            f"{sorted(names)}")
+        self.config = replace(StreamLabelingConfig(), **overrides)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or 'rgb_array' (found {render_mode!r})")
+        self.render_mode = render_mode
+        self.scenario_arg = scenario
+        self._load()
+        self.action_space = spaces.Discrete(len(Action))
+        self.observation_space = spaces.Box(_LOW, _HIGH, dtype=np.float32)
+
+    def _load(self) -> None:
+        cfg = self.config
+        assets = load_assets(self.scenario_arg, replace(cfg.detector, seed=cfg.seed))
+        self.scenario = assets.scenario
+        self.seed_detector = assets.seed
+        feats = assets.features
+        self._stream = self.seed_detector.bank(feats["stream"], self.scenario.stream)
+        self._val = self.seed_detector.bank(feats["val"], self.scenario.val)
+        self._test = self.seed_detector.bank(feats["test"], self.scenario.test)
+        self._image_features = np.asarray(feats["stream"].image_features, dtype=np.float32)
+        self._seed_map_val = self.seed_detector.evaluate(self._val).map
+        self._civ = None
+        self.detector = None
+
+    @property
+    def civ(self) -> CrossImageValidator:
+        """The CIV validator (its feature extractor is loaded on first use)."""
+        if self._civ is None:
+            from wsl_gym.features.extractor import FeatureExtractor
+
+            self._civ = CrossImageValidator(FeatureExtractor(), self.scenario.labeled,
+                                            replace(self.config.civ, seed=self.config.seed,
+                                                    threshold=self.config.score_threshold),
+                                            self.scenario.root / "features" / "civ")
+        return self._civ
+
+    # --- episode ----------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None
+              ) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        n = len(self._stream)
+        length = n if self.config.window is None else min(self.config.window, n)
+        options = options or {}
+        if "start" in options:
+            start = int(options["start"])
+            if not 0 <= start <= n - length:
+                raise ValueError(f"options['start'] must be in [0, {n - length}] "
+                                 f"(found {start})")
+        else:
+            start = int(self.np_random.integers(0, n - length + 1))
+        self._frames = np.arange(start, start + length)
+        self._t = 0
+        self.detector = self.seed_detector.copy()
+        self._map_val = self._seed_map_val
+        self._queries = 0
+        self._pseudo = 0
+        self._pending = False
+        self._last_query = -1
+        self._queried_features: list[np.ndarray] = []
+        self._last_action: int | None = None
+        self._observe()
+        return self._obs.copy(), self._info(0.0, False)
+
+    def _observe(self) -> None:
+        """Detections, CIV and the observation of the current frame."""
+        i = int(self._frames[self._t])
+        det = self.detector.predict(self._stream, i)
+        self._detections = det
+        thr = self.config.score_threshold
+        confident = det.scores >= thr
+        if confident.any():
+            self._civ_result = self.civ.validate(self.detector, i, self._stream.frames[i], det)
+            civ_score, civ_passed = self._civ_result.score, float(self._civ_result.passed)
+        else:
+            self._civ_result, civ_score, civ_passed = None, 0.0, 0.0
+        top = det.scores[:5]
+        counts = np.bincount(det.labels[:5], minlength=1).astype(np.float64)
+        p = counts[counts > 0] / max(counts.sum(), 1)
+        entropy = float(-(p * np.log(p)).sum() / np.log(5)) if len(p) else 0.0
+        length = len(self._frames)
+        x = self._image_features[i]
+        if self._queried_features:
+            Q = np.stack(self._queried_features)
+            sims = Q @ x / (np.linalg.norm(Q, axis=1) * np.linalg.norm(x) + 1e-12)
+            novelty = 1.0 - float(sims.max())
+        else:
+            novelty = 1.0
+        since = self._t - self._last_query if self._last_query >= 0 else self._t
+        budget = self.config.budget
+        obs = np.array([
+            top[0] if len(top) else -2.0, top.mean() if len(top) else -2.0,
+            confident.sum() / MAX_CONFIDENT, entropy, civ_score, civ_passed,
+            float(not confident.any()), novelty, since / length,
+            (budget - self._queries) / budget if budget else 0.0, self._t / length,
+        ], dtype=np.float32)
+        self._obs = np.clip(obs, _LOW, _HIGH)
+
+    def action_masks(self) -> np.ndarray:
+        """Valid actions now, ``(3,)`` bool: query is hidden once the budget is spent."""
+        return np.array([True, self._queries < self.config.budget, True])
+
+    def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
+        if self.detector is None:
+            raise RuntimeError("call reset() before step()")
+        if self._t >= len(self._frames):
+            raise RuntimeError("the episode is over; call reset()")
+        action = self._check_action(action)
+        cfg = self.config
+        i = int(self._frames[self._t])
+        reward, invalid = 0.0, False
+        if action == Action.QUERY and self._queries >= cfg.budget:
+            action, invalid = Action.SKIP, True
+        if action == Action.QUERY:
+            self.detector.add(self._stream.ground_truth(i))
+            self._queries += 1
+            self._last_query = self._t
+            self._queried_features.append(self._image_features[i])
+            self._pending = True
+            reward -= cfg.label_cost
+        elif action == Action.PSEUDO_LABEL:
+            examples = self._stream.pseudo(i, self._detections, cfg.score_threshold)
+            if len(examples.positive_labels):
+                self.detector.add(examples, mode=cfg.pseudo_label)
+                self._pseudo += 1
+                self._pending = True
+        self._last_action = int(action)
+        self._t += 1
+        terminated = self._t == len(self._frames)
+        gain = 0.0
+        if self._pending and (terminated or self._t % cfg.retrain_every == 0):
+            self.detector.retrain()
+            new = self.detector.evaluate(self._val).map
+            gain, self._map_val = new - self._map_val, new
+            self._pending = False
+        reward += cfg.reward_scale * gain
+        info = self._info(gain, invalid)
+        if terminated:
+            info["map_test"] = self.detector.evaluate(self._test).map
+        else:
+            self._observe()
+        return self._obs.copy(), float(reward), terminated, False, info
+
+    def _check_action(self, action) -> Action:
+        a = np.asarray(action)
+        if a.shape not in ((), (1,)) or a.dtype.kind not in "iu":
+            raise ValueError(f"action must be an integer in {{0, 1, 2}} (found {action!r} "
+                             f"of dtype {a.dtype})")
+        value = int(a.reshape(-1)[0])
+        if not self.action_space.contains(value):
+            raise ValueError(f"action {value} is outside Discrete(3): 0 skip, 1 query, "
+                             f"2 pseudo-label")
+        return Action(value)
+
+    def _info(self, gain: float, invalid: bool) -> dict:
+        t = min(self._t, len(self._frames) - 1)
+        return {
+            "frame_index": int(self._frames[t]),
+            "map_val": float(self._map_val),
+            "queries_used": self._queries,
+            "budget_left": self.config.budget - self._queries,
+            "pseudo_labeled": self._pseudo,
+            "ap_gain": float(gain),
+            "invalid_action": invalid,
+            "civ_passed": bool(self._obs[5]),
+        }
+
+    # --- views ------------------------------------------------------------------------
+
+    def pool(self) -> StreamPool:
+        """The whole stream for pool-based baselines (stream-based agents never use it)."""
+        if not hasattr(self, "_pool"):
+            scores = np.array([self.seed_detector.scores(self._stream, i).max()
+                               for i in range(len(self._stream))], dtype=np.float32)
+            feats = self._image_features.copy()
+            feats.flags.writeable = False
+            scores.flags.writeable = False
+            self._pool = StreamPool(feats, scores, tuple(f.frame_id for f in
+                                                         self.scenario.stream))
+        return self._pool
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        if self.detector is None:
+            raise RuntimeError("call reset() before render()")
+        t = min(self._t, len(self._frames) - 1)
+        frame = self._stream.frames[int(self._frames[t])]
+        d = self._detections
+        keep = d.scores >= self.config.score_threshold
+        image = draw_boxes(read_image(frame.image_path), d.boxes[keep], d.labels[keep],
+                           tuple(self.scenario.class_names), scores=d.scores[keep])
+        import cv2
+
+        verdict = ("CIV pass" if self._obs[5] else "CIV fail") if keep.any() else "no det"
+        last = "-" if self._last_action is None else Action(self._last_action).name.lower()
+        cv2.putText(image, f"{verdict} | last: {last} | budget {self._queries}/"
+                    f"{self.config.budget}", (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
+                    (255, 255, 0), 1, cv2.LINE_AA)
+        return image
+
+    # --- pickling: the heavy, derived state is rebuilt from the disk caches -----------
+
+    def __getstate__(self) -> dict:
+        state = {k: v for k, v in vars(self).items()
+                 if k not in ("_stream", "_val", "_test", "_civ", "_pool", "seed_detector",
+                              "scenario", "_image_features")}
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        detector = state.pop("detector")
+        episode = {k: state.pop(k) for k in list(state) if k in _EPISODE_KEYS}
+        vars(self).update(state)
+        self._load()
+        if detector is not None:
+            # the episode's detector must use the reloaded seed's basis (same numbers)
+            detector.basis_ = self.seed_detector.basis_
+            self.detector = detector
+            vars(self).update(episode)
+
+
+_EPISODE_KEYS = ("_frames", "_t", "_map_val", "_queries", "_pseudo", "_pending", "_last_query",
+                 "_queried_features", "_last_action", "_detections", "_civ_result", "_obs")
