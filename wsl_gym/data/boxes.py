@@ -7,6 +7,7 @@ has x1 == x2. Every function computes in float64 and raises `ValueError` on wron
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -118,30 +119,45 @@ def batched_nms(
     sorted by descending score, equal scores in index order. With ``max_output`` it is the
     first ``max_output`` indices of the full result. One greedy pass in that global order
     (each label's boxes are visited in their own NMS order, so the kept sets are those of
-    separate per-label runs), stopping once ``max_output`` boxes are kept.
+    separate per-label runs), compiled with numba, stopping once ``max_output`` are kept.
     """
     b = as_boxes(boxes)
     s = _as_scores(scores, len(b))
-    lab = _as_vector(labels, len(b), "labels")
+    lab = _as_vector(labels, len(b), "labels").astype(np.int64)
     order = np.argsort(-s, kind="stable")
-    limit = len(order) if max_output is None else max_output
-    x1, y1, x2, y2 = b.T
-    areas = (x2 - x1 + 1) * (y2 - y1 + 1)
-    keep = []
-    while order.size and len(keep) < limit:
-        best, rest = order[0], order[1:]
-        keep.append(best)
-        same = rest[lab[rest] == lab[best]]
-        iw = np.minimum(x2[best], x2[same]) - np.maximum(x1[best], x1[same]) + 1
-        ih = np.minimum(y2[best], y2[same]) - np.maximum(y1[best], y1[same]) + 1
-        inter = np.maximum(iw, 0) * np.maximum(ih, 0)
-        union = areas[best] + areas[same] - inter
-        with np.errstate(divide="ignore", invalid="ignore"):
-            iou = np.where(union > 0, inter / union, 0.0)
-        suppressed = same[iou > iou_threshold]
-        order = rest[~np.isin(rest, suppressed, assume_unique=True)] if len(suppressed) \
-            else rest
-    return np.asarray(keep, dtype=np.int64)
+    limit = len(order) if max_output is None else int(max_output)
+    return _greedy_batched_nms(np.ascontiguousarray(b, dtype=np.float64), lab, order,
+                               float(iou_threshold), limit)
+
+
+@numba.njit(cache=True)
+def _greedy_batched_nms(b: np.ndarray, lab: np.ndarray, order: np.ndarray,
+                        iou_threshold: float, limit: int) -> np.ndarray:  # pragma: no cover
+    n = len(order)
+    suppressed = np.zeros(n, dtype=np.bool_)
+    keep = np.empty(min(n, max(limit, 0)), dtype=np.int64)
+    kept = 0
+    for p in range(n):
+        if kept >= limit:
+            break
+        if suppressed[p]:
+            continue
+        i = order[p]
+        keep[kept] = i
+        kept += 1
+        area_i = (b[i, 2] - b[i, 0] + 1) * (b[i, 3] - b[i, 1] + 1)
+        for q in range(p + 1, n):
+            j = order[q]
+            if suppressed[q] or lab[j] != lab[i]:
+                continue
+            iw = max(min(b[i, 2], b[j, 2]) - max(b[i, 0], b[j, 0]) + 1, 0.0)
+            ih = max(min(b[i, 3], b[j, 3]) - max(b[i, 1], b[j, 1]) + 1, 0.0)
+            inter = iw * ih
+            union = area_i + (b[j, 2] - b[j, 0] + 1) * (b[j, 3] - b[j, 1] + 1) - inter
+            iou = inter / union if union > 0 else 0.0
+            if iou > iou_threshold:
+                suppressed[q] = True
+    return keep[:kept]
 
 
 def clip_boxes(boxes: ArrayLike, width: int, height: int) -> np.ndarray:

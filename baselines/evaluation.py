@@ -1,0 +1,54 @@
+"""One evaluation loop for every agent: the paper's policies and trained SB3 models."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from baselines.policies import Policy
+
+__all__ = ["SB3Agent", "run_episode"]
+
+
+class SB3Agent(Policy):
+    """A trained Stable-Baselines3 model behind the policy interface (deterministic actions;
+    masks passed when the model takes them, as sb3-contrib's MaskablePPO does)."""
+
+    def __init__(self, model, name: str = "sb3") -> None:
+        self.model, self.name = model, name
+
+    def reset(self, env) -> None:
+        self.env = env
+
+    def predict(self, obs: np.ndarray, info: dict) -> int:
+        kwargs = {}
+        if "action_masks" in self.model.predict.__code__.co_varnames:
+            kwargs["action_masks"] = self.env.unwrapped.action_masks()
+        action, _ = self.model.predict(obs, deterministic=True, **kwargs)
+        return int(action)
+
+
+def run_episode(policy: Policy, env, seed: int) -> dict:
+    """One episode of ``policy`` on ``env`` from ``reset(seed=seed)``; its summary row."""
+    start = time.perf_counter()
+    obs, info = env.reset(seed=seed)
+    policy.reset(env)
+    total, terminated, truncated = 0.0, False, False
+    queried, pseudo = [], []
+    while not (terminated or truncated):
+        action = policy.predict(obs, info)
+        frame = info["frame_index"]
+        obs, reward, terminated, truncated, info = env.step(action)
+        total += reward
+        if action == 1 and not info["invalid_action"]:
+            queried.append(frame)
+        elif action == 2:
+            pseudo.append(frame)
+    return {
+        "policy": policy.name, "seed": seed, "map_val": info["map_val"],
+        "map_test": info.get("map_test"), "queries_used": info["queries_used"],
+        "pseudo_labeled": info["pseudo_labeled"], "return": total,
+        "queried_frames": queried, "pseudo_label_actions": len(pseudo),
+        "wall_seconds": time.perf_counter() - start,
+    }

@@ -1,0 +1,94 @@
+"""CIV: the paste rule, known objects pass, background fails, caching changes nothing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from wsl_gym.data.boxes import box_iou
+from wsl_gym.detector import DetectorConfig, MinibootstrapConfig
+from wsl_gym.detector.bank import Detections
+from wsl_gym.detector.protocol import seed_detector
+from wsl_gym.features.extractor import FeatureExtractor
+from wsl_gym.scoring import CIVConfig, CrossImageValidator, paste
+
+
+@pytest.mark.parametrize(("size", "expected"), [(50, 50), (90, 60), (10, 60)])
+def test_paste_resizes_outside_0_2_to_0_6(size, expected):
+    target = np.zeros((100, 200, 3), np.uint8)
+    crop = np.full((size, size // 2 or 1, 3), 255, np.uint8)
+    out, box = paste(target, crop, np.random.default_rng(0))
+    h = box[3] - box[1] + 1
+    assert h == expected
+    x1, y1, x2, y2 = box.astype(int)
+    assert (out[y1:y2 + 1, x1:x2 + 1] == 255).all()
+    assert out.sum() == 255 * 3 * (y2 - y1 + 1) * (x2 - x1 + 1)
+    assert 0 <= x1 and x2 < 200 and 0 <= y1 and y2 < 100
+
+
+@pytest.fixture(scope="module")
+def setting(tiny_features):
+    scenario, feats = tiny_features
+    config = DetectorConfig(n_centers=300, minibootstrap=MinibootstrapConfig(500, 4),
+                            refine_dims=64)
+    det = seed_detector(scenario, feats, config)
+    return scenario, feats, det, FeatureExtractor()
+
+
+def _one(box, label):
+    return Detections(np.asarray([box], float), np.array([1.0]), np.array([label]),
+                      np.array([0]))
+
+
+def _known_object(scenario, feats, det):
+    """The labeled frame whose box the seed scores highest (from its cached feature)."""
+    def score(i):
+        frame = scenario.labeled[i]
+        return det.score_rows(det.basis_.kernel_rows(feats.gt(i)))[0, frame.labels[0]]
+
+    best = max(range(len(scenario.labeled)), key=score)
+    return best, scenario.labeled[best]
+
+
+def test_a_well_known_object_passes_and_background_fails(setting):
+    """At the paper's 0.5 the seed's scores rarely survive a new context here (the box is
+    re-found, IoU > 0.5, but scores fall from ~1.0 to ~0.1-0.3: see the README), so the
+    mechanism is tested at a threshold of 0: re-found known objects pass, background not."""
+    scenario, feats, det, extractor = setting
+    civ = CrossImageValidator(extractor, scenario.labeled, CIVConfig(threshold=0.0))
+    i, frame = _known_object(scenario, feats["labeled"], det)
+    known = civ.validate(det, i, frame, _one(frame.boxes[0], frame.labels[0]))
+    assert known.passed and known.successes[0] >= 3 and known.score > 0.0
+    stream = scenario.stream[0]
+    corner = np.array([0, 0, 24, 24], float)
+    assert box_iou(corner[None], stream.boxes).max(initial=0) == 0
+    background = civ.validate(det, 0, stream, _one(corner, 0))
+    assert not background.passed and background.successes[0] < 3
+
+
+def test_same_seed_same_result_with_and_without_the_cache(setting, tmp_path):
+    scenario, _, det, extractor = setting
+    frame = scenario.stream[1]
+    dets = _one(frame.boxes[0], frame.labels[0])
+    fresh = CrossImageValidator(extractor, scenario.labeled, CIVConfig(seed=4))
+    cached = CrossImageValidator(extractor, scenario.labeled, CIVConfig(seed=4), tmp_path)
+    a, b = fresh.validate(det, 1, frame, dets), cached.validate(det, 1, frame, dets)
+    reread = CrossImageValidator(extractor, scenario.labeled, CIVConfig(seed=4), tmp_path)
+    c = reread.validate(det, 1, frame, dets)
+    assert reread.extractions == 0 and cached.extractions == 5
+    for other in (b, c):
+        np.testing.assert_array_equal(a.successes, other.successes)
+        np.testing.assert_allclose(a.consistency, other.consistency)
+    assert fresh.validate(det, 1, frame, dets).score == a.score
+    assert fresh.extractions == 5  # the second call was answered from memory
+
+
+def test_only_confident_detections_are_checked(setting):
+    scenario, _, det, extractor = setting
+    civ = CrossImageValidator(extractor, scenario.labeled)
+    frame = scenario.stream[2]
+    low = Detections(frame.boxes[:1].astype(float), np.array([0.2]), frame.labels[:1],
+                     np.array([0]))
+    result = civ.validate(det, 2, frame, low)
+    assert len(result.detections) == 0 and not result.passed and result.score == 0.0
+    assert civ.extractions == 0
