@@ -6,6 +6,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import scipy.linalg
 
 from wsl_gym.data.boxes import box_iou, paired_box_iou
 from wsl_gym.detector import (
@@ -52,7 +53,7 @@ def test_incremental_updates_equal_a_refit_from_scratch(seeded, stream):
     new = _updated(det, stream, range(0, 30))
     X, Y = new.training_set()
     assert len(X) == new.n_rows_ > det.n_rows_
-    ref = Falkon(CONFIG.sigma, penalty=CONFIG.penalty, maxiter=CONFIG.maxiter).fit(
+    ref = Falkon(CONFIG.sigma, penalty=CONFIG.penalty, maxiter=300).fit(
         X, Y, centers=new.basis_.centers)
     probe = det.basis_.normalise(feats["val"].proposals(0)[2][:50])
     expected = ref.predict(probe)
@@ -61,6 +62,19 @@ def test_incremental_updates_equal_a_refit_from_scratch(seeded, stream):
     np.testing.assert_allclose(got, expected, atol=1e-4 * scale)
     # the stored model is the refit's to rounding of the kernel rows (float32 vs float64)
     assert np.linalg.norm(new.alpha_ - ref.alpha_) <= 1e-3 * np.linalg.norm(ref.alpha_)
+    # and the exact Nystrom solution by a dense solve from scratch, in plain numpy
+    C = new.basis_.centers.astype(np.float64)
+
+    def gauss(A, B):
+        d = (A * A).sum(1)[:, None] + (B * B).sum(1)[None] - 2 * A @ B.T
+        return np.exp(-np.maximum(d, 0) / (2 * CONFIG.sigma**2))
+
+    M = len(C)
+    T = np.linalg.cholesky(gauss(C, C) + 1e-13 * M * np.eye(M)).T
+    phi = scipy.linalg.solve_triangular(T, gauss(X.astype(np.float64), C).T, trans="T").T
+    beta = np.linalg.solve(phi.T @ phi + CONFIG.penalty * len(X) * np.eye(M), phi.T @ Y)
+    dense = gauss(probe.astype(np.float64), C) @ scipy.linalg.solve_triangular(T, beta)
+    np.testing.assert_allclose(got, dense, atol=1e-4 * scale)
 
 
 def test_update_does_not_depend_on_the_order_of_frames(seeded, stream):
@@ -110,7 +124,7 @@ def test_seed_minibootstrap_matches_the_reference_loop(tiny_features):
     def fit(x, y):
         Y = -np.ones((len(x), k))
         Y[np.arange(len(Pn)), labels] = 1.0
-        return Falkon(CONFIG.sigma, penalty=CONFIG.penalty, maxiter=CONFIG.maxiter).fit(
+        return Falkon(CONFIG.sigma, penalty=CONFIG.penalty, maxiter=300).fit(
             x, Y, centers=det.basis_.centers)
 
     class InOrder:

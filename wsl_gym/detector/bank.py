@@ -1,8 +1,8 @@
 """What the on-line detector fixes at seed time, and a split's features seen through it.
 
 :class:`FeatureBasis` is everything the seed fit freezes: the feature normalisation
-``x <- (x - mu) * 20 / mean ||x - mu||``, the Nyström centres with FALKON's preconditioner
-``(T, A)``, and the projection the box refiner works in. Because it never changes
+``x <- (x - mu) * 20 / mean ||x - mu||``, the Nyström centres with FALKON's whitening
+``T``, and the projection the box refiner works in. Because it never changes
 afterwards, the kernel rows ``k(x, centres)`` of a cached RoI are fixed for the detector's
 whole life (every copy, every update), so :class:`FrameBank` computes them once per frame,
 on first use, and keeps them: scoring a frame is then one ``(P, M) x (M, k)`` product.
@@ -49,22 +49,23 @@ class Detections:
 
 
 class FeatureBasis:
-    """Normalisation, Nyström centres, preconditioner and refinement projection of a seed.
+    """Normalisation, Nyström centres, whitening and refinement projection of a seed.
 
     ``mean: (D,)``, ``scale`` (so that normalised seed features have mean norm 20),
-    ``centers: (M, D)`` normalised float32, ``T, A: (M, M)`` float64 torch (see
-    :func:`wsl_gym.detector.falkon.precondition`), ``projection: (D, r)`` or ``None`` (the
+    ``centers: (M, D)`` normalised float32, ``T: (M, M)`` float64 torch, upper triangular
+    with ``T^T T = K_MM + eps M I`` (:func:`wsl_gym.detector.falkon.precondition`),
+    ``projection: (D, r)`` or ``None`` (the
     refiner then sees the normalised features themselves). Kernel rows are computed in
     float32 (relative error ~1e-7, :class:`~wsl_gym.detector.falkon.GaussianKernel`).
     """
 
     def __init__(self, mean: np.ndarray, scale: float, centers: np.ndarray, sigma: float,
-                 T: torch.Tensor, A: torch.Tensor, projection: np.ndarray | None) -> None:
+                 T: torch.Tensor, projection: np.ndarray | None) -> None:
         self.mean = mean.astype(np.float32)
         self.scale = float(scale)
         self.centers = centers.astype(np.float32)
         self.kernel = GaussianKernel(sigma, dtype="float32")
-        self.T, self.A = T, A
+        self.T = T
         self.projection = None if projection is None else projection.astype(np.float32)
 
     @property
@@ -239,9 +240,18 @@ class FrameBank:
 
     def precompute(self, batch: int = 32) -> FrameBank:
         """Compute the kernel rows of every frame now; returns ``self``."""
+        if self._ready.all():
+            return self
         for start in range(0, len(self), batch):
             self._fill(np.arange(start, min(start + batch, len(self))))
         return self
+
+    def kernel_rows_all(self) -> np.ndarray:
+        """All kernel rows ``(N, P, M)`` (zero past each frame's proposal count); call
+        :meth:`precompute` first."""
+        if not self._ready.all():
+            raise RuntimeError("call precompute() before kernel_rows_all()")
+        return self._kernel
 
     def kernel(self, i: int) -> np.ndarray:
         """Kernel rows ``(P_i, M)`` float32 of frame ``i``'s proposals."""

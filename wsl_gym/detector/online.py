@@ -5,8 +5,12 @@ the Nyström centres, the preconditioner and the whitened Gram matrix
 ``G = Phi^T Phi`` (``Phi = k(X, C) T^{-1}``, :mod:`wsl_gym.detector.falkon`), and differ
 only in their targets: a positive of class ``c`` has target +1 for ``c`` and -1 for every
 other class (so a class's positives are negatives of the others), a background RoI -1 for
-all. One system with ``k`` right-hand sides costs one ``M x M`` product per CG iteration
-for all classes, which is what makes a retrain cheap.
+all. The system is solved exactly: FALKON's whitening ``T`` (so the
+accumulated ``G`` is well conditioned, :mod:`wsl_gym.detector.falkon`), then one Cholesky
+of ``G / n + lambda I`` shared by the ``k`` classes and ``alpha = T^{-1} beta``, the
+solution FALKON's conjugate gradient converges to. At M = 1,000 that factorisation
+(~0.3 GFLOP) is cheaper than CG, and exact: 20 CG iterations (the paper's) left the
+small-shift oracle at 0.38 test mAP, below its own seed, where 50 reached 0.64.
 
 Seed fit (:meth:`OnlineDetector.fit`). Features are normalised ``x <- (x - mu) * 20 /
 mean ||x - mu||`` with ``mu`` and the norm of the seed's positives and the negatives
@@ -21,11 +25,12 @@ Incremental rule (:meth:`OnlineDetector.add`, :meth:`OnlineDetector.retrain`). P
 an added frame are always added. Its background candidates (``mode="all"``) go through one
 Minibootstrap step against the model of the last retrain: those scoring above ``hard``
 (-0.7) for some class are added, the others are dropped; negatives already in the training
-set are never revisited. The rows enter ``G`` and ``Phi^T Y`` at once; ``retrain`` runs
-FALKON's CG from zero on the accumulated system. Guarantee (tested): after any sequence of
-``add`` and ``retrain``, the classifier is the FALKON model of :meth:`training_set` with the
-same centres, to the float32 precision of the kernel rows, and it does not depend on the
-order in which frames were added between two retrains.
+set are never revisited. ``retrain`` adds the rows queued since the last one to ``G`` and
+``Phi^T Y`` in one product and solves the accumulated system.
+Guarantee (tested): after any sequence of ``add`` and ``retrain``, the classifier is the
+exact Nyström solution on :meth:`training_set` with the same centres (a dense solve from
+scratch, and FALKON run to convergence), to the float32 precision of the kernel rows, and
+it does not depend on the order in which frames were added between two retrains.
 
 Box refinement. :class:`~wsl_gym.detector.refine.BoxRefiner` per class (RoIs with IoU >
 0.6, R-CNN deltas, whitened targets, lambda = 1000, Cholesky), on the normalised features
@@ -55,7 +60,6 @@ from wsl_gym.detector.falkon import (
     GaussianKernel,
     NotFittedError,
     _precondition,
-    falkon_solve,
     whiten,
 )
 from wsl_gym.detector.minibootstrap import MinibootstrapConfig
@@ -69,10 +73,8 @@ __all__ = ["DetectorConfig", "OnlineDetector"]
 class DetectorConfig:
     """Hyper-parameters of :class:`OnlineDetector` (module docstring for their roles).
 
-    ``sigma``, ``penalty``, ``n_centers``, ``maxiter``: FALKON (Gaussian width on the
-    normalised features, lambda, M, CG iterations: 50, not the paper's 20, because at
-    lambda = 1e-5 twenty iterations left the small-shift oracle at 0.38 test mAP, below
-    its seed, where 50 reach 0.64 and 100 add nothing); ``positive_center_share``: most centres
+    ``sigma``, ``penalty``, ``n_centers``: FALKON (Gaussian width on the normalised
+    features, lambda, M); ``positive_center_share``: most centres
     drawn from positives; ``minibootstrap``: its batch size, iterations and thresholds;
     ``negative_iou``: a RoI below this IoU with every box is background; ``refine_*``: the
     box refiner (``refine_dims=None`` regresses from all feature dims); ``candidates``,
@@ -83,13 +85,12 @@ class DetectorConfig:
     penalty: float = 1e-5
     n_centers: int = 1000
     positive_center_share: float = 0.5
-    maxiter: int = 50
     minibootstrap: MinibootstrapConfig = field(default_factory=MinibootstrapConfig)
     negative_iou: float = 0.3
     refine_min_iou: float = 0.6
     refine_penalty: float = 1000.0
     refine_dims: int | None = 256
-    candidates: int = 600
+    candidates: int = 300
     nms_iou: float = 0.3
     max_detections: int = 100
     seed: int = 0
@@ -98,7 +99,7 @@ class DetectorConfig:
         if not (self.sigma > 0 and self.penalty > 0):
             raise ValueError(f"sigma and penalty must be > 0 (found {self.sigma}, "
                              f"{self.penalty})")
-        for name in ("n_centers", "maxiter", "candidates", "max_detections"):
+        for name in ("n_centers", "candidates", "max_detections"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1 (found {getattr(self, name)})")
         if not 0 <= self.positive_center_share <= 1:
@@ -181,7 +182,7 @@ class OnlineDetector:
         centers = np.concatenate([Pn[np.sort(rng.choice(len(Pn), n_pos, replace=False))],
                                   Nn[np.sort(rng.choice(len(Nn), n_neg, replace=False))]])
         K_MM = GaussianKernel(cfg.sigma).tensor(centers, centers)
-        T, A, _ = _precondition(K_MM, cfg.penalty, DEFAULT_JITTER)
+        T, _, _ = _precondition(K_MM, cfg.penalty, DEFAULT_JITTER)
         projection = None
         if cfg.refine_dims is not None and cfg.refine_dims < P.shape[1]:
             Z = centred[rng.choice(len(centred), min(len(centred), PCA_ROWS), replace=False)]
@@ -189,7 +190,7 @@ class OnlineDetector:
             Z -= Z.mean(0)
             _, vecs = torch.linalg.eigh(Z.T @ Z)
             projection = vecs[:, -cfg.refine_dims:].flip(1).numpy()
-        self.basis_ = FeatureBasis(mean, scale, centers, cfg.sigma, T, A, projection)
+        self.basis_ = FeatureBasis(mean, scale, centers, cfg.sigma, T, projection)
 
         M = len(centers)
         self._gram = torch.zeros(M, M, dtype=torch.float64)
@@ -216,6 +217,7 @@ class OnlineDetector:
 
         self.refiner_ = BoxRefiner(penalty=cfg.refine_penalty, min_iou=cfg.refine_min_iou)
         self._pending_pairs: list[tuple] = []
+        self._pending_rows: list[tuple[np.ndarray, np.ndarray]] = []
         for e in examples:
             self._queue_pairs(e)
         if not self._pending_pairs:
@@ -230,17 +232,26 @@ class OnlineDetector:
         if len(K) == 0:
             return
         phi = whiten(torch.from_numpy(K).to(torch.float64), self.basis_.T)
-        self._gram.addmm_(phi.T, phi, alpha=sign)
-        self._rhs.addmm_(phi.T, torch.from_numpy(Y), alpha=sign)
+        # new tensors, never in place: copies of this detector share the old ones
+        self._gram = torch.addmm(self._gram, phi.T, phi, alpha=sign)
+        self._rhs = torch.addmm(self._rhs, phi.T, torch.from_numpy(Y), alpha=sign)
         self.n_rows_ += int(sign) * len(K)
 
     def _solve(self) -> None:
-        cfg = self.config
-        gram = (self._gram + self._gram.T) / 2
-        alpha, _ = falkon_solve(gram.__matmul__, self._rhs, self.n_rows_, cfg.penalty,
-                                self.basis_.T, self.basis_.A, cfg.maxiter)
-        self.alpha_ = alpha
-        self._alpha32 = alpha.astype(np.float32)
+        """The exact solution of FALKON's Nyström problem on the accumulated system: one
+        Cholesky of the whitened ``G / n + lambda I`` shared by all classes, then
+        ``alpha = T^{-1} beta`` (module docstring)."""
+        n, lam = self.n_rows_, self.config.penalty
+        H = (self._gram + self._gram.T) / (2 * n)
+        H.diagonal().add_(lam)
+        L, info = torch.linalg.cholesky_ex(H)
+        if int(info) != 0:
+            raise np.linalg.LinAlgError(f"G / n + penalty I is not positive definite "
+                                        f"(penalty = {lam:g}, {n} rows)")
+        beta = torch.cholesky_solve(self._rhs / n, L)
+        alpha = torch.linalg.solve_triangular(self.basis_.T, beta, upper=True)
+        self.alpha_ = alpha.numpy()
+        self._alpha32 = self.alpha_.astype(np.float32)
         self._dirty = False
 
     def _max_score(self, K: np.ndarray) -> np.ndarray:
@@ -273,8 +284,8 @@ class OnlineDetector:
             rows_X.append(b.normalise(examples.roi_features[examples.negative_rois[hard]]))
             n_neg = len(hard)
         if len(labels) + n_neg:
-            K = np.concatenate(rows_K)
-            self._accumulate(K, _targets(labels, n_neg, self.n_classes))
+            self._pending_rows.append((np.concatenate(rows_K),
+                                       _targets(labels, n_neg, self.n_classes)))
             self._train_X = [*self._train_X, np.concatenate(rows_X)]
             self._train_labels = [*self._train_labels, labels, np.full(n_neg, -1)]
             self.n_positives_ += len(labels)
@@ -300,6 +311,10 @@ class OnlineDetector:
     def retrain(self) -> OnlineDetector:
         """Solve the classifiers and refiners for everything added so far."""
         self._check_fitted()
+        if self._pending_rows:
+            K, Y = (np.concatenate(parts) for parts in zip(*self._pending_rows, strict=True))
+            self._accumulate(K, Y)
+            self._pending_rows = []
         if self._dirty:
             self._solve()
         self._flush_pairs()
@@ -319,9 +334,9 @@ class OnlineDetector:
         """An independent snapshot (the basis and the stored rows are shared, read-only)."""
         self._check_fitted()
         new = _copy.copy(self)
-        new._gram, new._rhs = self._gram.clone(), self._rhs.clone()
         new._train_X, new._train_labels = list(self._train_X), list(self._train_labels)
         new._pending_pairs = list(self._pending_pairs)
+        new._pending_rows = list(self._pending_rows)
         new.refiner_ = self.refiner_.copy()
         return new
 
@@ -361,24 +376,49 @@ class OnlineDetector:
                 ) -> Detections:
         """Detections of frame ``i`` (module docstring: refinement, NMS, at most
         ``max_detections``, by default the config's 100)."""
+        return self._detect(bank, i, self.scores(bank, i), max_detections)
+
+    def _detect(self, bank: FrameBank, i: int, S: np.ndarray,
+                max_detections: int | None = None) -> Detections:
+        """Detections of frame ``i`` from its proposals' class scores ``S: (P_i, k)``."""
+        return self._detect_many(bank, [i], [S], max_detections)[0]
+
+    def _detect_many(self, bank: FrameBank, frames: Sequence[int], scores: Sequence[np.ndarray],
+                     max_detections: int | None = None) -> list[Detections]:
+        """:meth:`_detect` of several frames, their candidates refined in one call."""
         cfg = self.config
         limit = cfg.max_detections if max_detections is None else max_detections
-        S = self.scores(bank, i)
-        boxes, _ = bank.proposals(i)
-        flat = S.reshape(-1)
-        n = min(cfg.candidates, len(flat))
-        top = np.argpartition(-flat, n - 1)[:n] if n < len(flat) else np.arange(len(flat))
-        rois, labels = np.divmod(top, self.n_classes)
-        frame = bank.frames[i]
-        refined = self.refiner_.predict(bank.refine_features(i)[rois], boxes[rois], labels)
-        refined = clip_boxes(refined, frame.width, frame.height)
-        scores = flat[top].astype(np.float64)
-        keep = batched_nms(refined, scores, labels, cfg.nms_iou, limit)
-        return Detections(refined[keep], scores[keep], labels[keep], rois[keep])
+        picks = []
+        for S in scores:
+            flat = S.reshape(-1)
+            n = min(cfg.candidates, len(flat))
+            top = np.argpartition(-flat, n - 1)[:n] if n < len(flat) else np.arange(len(flat))
+            picks.append((top, flat[top].astype(np.float64)))
+        rois = [np.divmod(top, self.n_classes) for top, _ in picks]
+        X = np.concatenate([bank.refine_features(i)[r] for i, (r, _) in zip(frames, rois,
+                                                                              strict=True)])
+        B = np.concatenate([bank.proposals(i)[0][r] for i, (r, _) in zip(frames, rois,
+                                                                           strict=True)])
+        L = np.concatenate([lab for _, lab in rois])
+        refined = self.refiner_.predict(X, B, L)
+        out, start = [], 0
+        for i, (r, lab), (_, sc) in zip(frames, rois, picks, strict=True):
+            frame = bank.frames[i]
+            box = clip_boxes(refined[start:start + len(r)], frame.width, frame.height)
+            start += len(r)
+            keep = batched_nms(box, sc, lab, cfg.nms_iou, limit)
+            out.append(Detections(box[keep], sc[keep], lab[keep], r[keep]))
+        return out
 
     def evaluate(self, bank: FrameBank, use_07_metric: bool = True) -> DetectionMetrics:
-        """VOC mAP at IoU 0.5 of this detector on every frame of ``bank``."""
-        dets = [self.predict(bank, i).as_dict() for i in range(len(bank))]
+        """VOC mAP at IoU 0.5 of this detector on every frame of ``bank`` (scored in one
+        product over the whole split)."""
+        self._check_bank(bank)
+        S = bank.precompute().kernel_rows_all() @ self._alpha32
+        counts = bank.features.num_proposals
+        frames = range(len(bank))
+        dets = [d.as_dict() for d in self._detect_many(
+            bank, frames, [S[i, :int(counts[i])] for i in frames])]
         gt = [{"boxes": f.boxes, "labels": f.labels, "difficult": f.difficult}
               for f in bank.frames]
         return evaluate_detections(dets, gt, use_07_metric=use_07_metric)
