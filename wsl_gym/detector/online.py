@@ -66,7 +66,11 @@ from wsl_gym.detector.minibootstrap import MinibootstrapConfig
 from wsl_gym.detector.refine import BoxRefiner
 from wsl_gym.metrics import DetectionMetrics, evaluate_detections
 
-__all__ = ["DetectorConfig", "OnlineDetector"]
+__all__ = ["MODEL_VERSION", "DetectorConfig", "OnlineDetector"]
+
+MODEL_VERSION = 1
+"""Bumped whenever a change to this module changes the fitted model, so caches of pickled
+seed detectors (:mod:`wsl_gym.envs.assets`) are rebuilt."""
 
 
 @dataclass(frozen=True)

@@ -3,8 +3,8 @@
 ``resolve_scenario("tiny")`` renders a preset into ``$WSL_GYM_HOME/scenarios/<preset>``
 (default ``~/.cache/wsl-gym``) unless it is there and intact; a path is used as is.
 ``load_assets`` prepares the feature cache when needed and fits the seed detector, whose
-pickle is cached beside the features under a name derived from the detector config and
-the feature fingerprint (temp file + rename).
+pickle is cached beside the features under a name derived from the detector's
+``MODEL_VERSION``, its config and the feature fingerprint (temp file + rename).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from wsl_gym._io import atomic_write_bytes
 from wsl_gym.data import Scenario, load_scenario
 from wsl_gym.data.synthetic import make_scenario
 from wsl_gym.data.synthetic.presets import PRESETS
-from wsl_gym.detector.online import DetectorConfig, OnlineDetector
+from wsl_gym.detector.online import MODEL_VERSION, DetectorConfig, OnlineDetector
 from wsl_gym.detector.protocol import seed_detector
 from wsl_gym.features.cache import SplitFeatures, load_features, prepare_features
 
@@ -60,7 +60,7 @@ def load_assets(scenario: str | Path, config: DetectorConfig) -> Assets:
     prepare_features(loaded, progress=False)
     features = load_features(loaded)
     manifest = json.loads((root / "features" / "manifest.json").read_text())
-    key = hashlib.sha256(json.dumps([asdict(config), manifest], sort_keys=True,
+    key = hashlib.sha256(json.dumps([MODEL_VERSION, asdict(config), manifest], sort_keys=True,
                                     default=str).encode()).hexdigest()[:16]
     path = root / "features" / f"seed-detector-{key}.pkl"
     if path.exists():
