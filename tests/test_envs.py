@@ -140,7 +140,8 @@ def test_render_shows_the_frame(root):
     env.reset(seed=0)
     image = env.render()
     frame = env.unwrapped.scenario.stream[env.unwrapped._frames[0]]
-    assert image.shape == (frame.height, frame.width, 3) and image.dtype == np.uint8
+    f = max(1, 480 // frame.width)
+    assert image.shape == (frame.height * f, frame.width * f, 3) and image.dtype == np.uint8
 
 
 def test_pool_is_read_only_and_covers_the_stream(root):

@@ -86,6 +86,10 @@ OBSERVATION_NAMES = (
 _LOW = np.array([-2, -2, 0, 0, 0, 0, 0, 0, 0, 0, 0], dtype=np.float32)
 _HIGH = np.array([2, 2, 1, 1, 2, 1, 1, 1, 1, 1, 1], dtype=np.float32)
 MAX_CONFIDENT = 10
+RENDER_WIDTH = 480
+"""``render`` upscales frames by an integer factor to at least this width."""
+RENDER_DETECTIONS = 5
+"""``render`` draws at most this many confident detections, best first."""
 
 
 class StreamLabelingEnv(gym.Env):
@@ -125,6 +129,10 @@ class StreamLabelingEnv(gym.Env):
 
     **Episode end**: ``terminated`` after the last frame of the stream (or window); the
     env never truncates (wrap it in ``TimeLimit`` for that).
+
+    **Rendering** (``render_mode="rgb_array"``): the frame, upscaled to >= 480 px wide,
+    with its 5 best detections >= ``score_threshold``, the CIV verdict, the last action and
+    the budget spent.
 
     **info** every step: ``frame_index``, ``map_val``, ``queries_used``, ``budget_left``,
     ``pseudo_labeled``, ``ap_gain`` (the mAP part of this step's reward, unscaled),
@@ -327,16 +335,20 @@ class StreamLabelingEnv(gym.Env):
             raise RuntimeError("call reset() before render()")
         t = min(self._t, len(self._frames) - 1)
         frame = self._stream.frames[int(self._frames[t])]
-        d = self._detections
-        keep = d.scores >= self.config.score_threshold
-        image = draw_boxes(read_image(frame.image_path), d.boxes[keep], d.labels[keep],
-                           tuple(self.scenario.class_names), scores=d.scores[keep])
         import cv2
 
-        verdict = ("CIV pass" if self._obs[5] else "CIV fail") if keep.any() else "no det"
+        d = self._detections
+        keep = np.flatnonzero(d.scores >= self.config.score_threshold)[:RENDER_DETECTIONS]
+        f = max(1, RENDER_WIDTH // frame.width)
+        image = cv2.resize(read_image(frame.image_path), None, fx=f, fy=f,
+                           interpolation=cv2.INTER_LINEAR)
+        image = draw_boxes(image, (d.boxes[keep] + 0.5) * f - 0.5, d.labels[keep],
+                           tuple(self.scenario.class_names), scores=d.scores[keep])
+
+        verdict = ("CIV pass" if self._obs[5] else "CIV fail") if len(keep) else "no det"
         last = "-" if self._last_action is None else Action(self._last_action).name.lower()
         cv2.putText(image, f"{verdict} | last: {last} | budget {self._queries}/"
-                    f"{self.config.budget}", (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
+                    f"{self.config.budget}", (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
                     (255, 255, 0), 1, cv2.LINE_AA)
         return image
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -86,6 +87,17 @@ def paste(target: np.ndarray, crop: np.ndarray, rng: np.random.Generator,
     return out, np.array([x, y, x + w - 1, y + h - 1], dtype=np.float64)
 
 
+MEMORY_ENTRIES = 2000
+"""Stitched images kept in memory (each ~0.8 MB of features + ~1.2 MB of kernel rows);
+older ones are dropped first and re-read from the disk cache when needed."""
+
+
+def _bounded_put(store: OrderedDict, key: str, value) -> None:
+    store[key] = value
+    while len(store) > MEMORY_ENTRIES:
+        store.popitem(last=False)
+
+
 class CrossImageValidator:
     """CIV of stream frames against ``labeled`` frames, with a cache of stitched RoIs.
 
@@ -100,10 +112,10 @@ class CrossImageValidator:
         self.labeled = tuple(labeled)
         self.config = config or CIVConfig()
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
-        self._memory: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._memory: OrderedDict[str, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._images: dict[Path, np.ndarray] = {}
         self._rows_basis = None
-        self._rows: dict[str, np.ndarray] = {}
+        self._rows: OrderedDict[str, np.ndarray] = OrderedDict()
         self.extractions = 0
 
     def _image(self, path: Path) -> np.ndarray:
@@ -126,7 +138,7 @@ class CrossImageValidator:
                                    str(target.image_path), pasted.tolist())).encode()
                              ).hexdigest()[:32]
         if key not in self._memory:
-            self._memory[key] = self._load(key) or self._extract(key, stitched)
+            _bounded_put(self._memory, key, self._load(key) or self._extract(key, stitched))
         boxes, feats = self._memory[key]
         return pasted, boxes, feats, key
 
@@ -154,9 +166,9 @@ class CrossImageValidator:
         kept per basis (every copy and update of one seed model shares its basis)."""
         basis = detector.basis_
         if self._rows_basis is not basis:
-            self._rows_basis, self._rows = basis, {}
+            self._rows_basis, self._rows = basis, OrderedDict()
         if key not in self._rows:
-            self._rows[key] = basis.kernel_rows(feats)
+            _bounded_put(self._rows, key, basis.kernel_rows(feats))
         return self._rows[key]
 
     def validate(self, detector: OnlineDetector, frame_index: int, frame: Frame,
