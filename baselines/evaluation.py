@@ -35,7 +35,7 @@ def run_episode(policy: Policy, env, seed: int) -> dict:
     obs, info = env.reset(seed=seed)
     policy.reset(env)
     total, terminated, truncated = 0.0, False, False
-    queried, pseudo = [], []
+    queried, pseudo, skipped = [], [], 0
     while not (terminated or truncated):
         action = policy.predict(obs, info)
         frame = info["frame_index"]
@@ -45,10 +45,13 @@ def run_episode(policy: Policy, env, seed: int) -> dict:
             queried.append(frame)
         elif action == 2:
             pseudo.append(frame)
+        else:
+            skipped += 1
     return {
         "policy": policy.name, "seed": seed, "map_val": info["map_val"],
         "map_test": info.get("map_test"), "queries_used": info["queries_used"],
         "pseudo_labeled": info["pseudo_labeled"], "return": total,
         "queried_frames": queried, "pseudo_label_actions": len(pseudo),
+        "frames": len(queried) + len(pseudo) + skipped,
         "wall_seconds": time.perf_counter() - start,
     }

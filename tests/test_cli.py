@@ -9,7 +9,8 @@ import pytest
 
 from wsl_gym.cli import build_parser, main
 
-SUBCOMMANDS = ["make-scenario", "show-scenario", "train-rpn", "prepare", "seed", "demo"]
+SUBCOMMANDS = ["make-scenario", "show-scenario", "train-rpn", "prepare", "seed", "benchmark",
+               "demo"]
 
 
 def test_every_subcommand_is_listed():

@@ -160,6 +160,24 @@ def _cmd_seed(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_benchmark(args: argparse.Namespace) -> int:
+    from baselines.benchmark import run_benchmark, table1
+    from wsl_gym.envs.assets import resolve_scenario
+
+    budgets = [int(b) for b in args.budgets.split(",") if b.strip()]
+    if not budgets or min(budgets) < 0:
+        raise ValueError(f"--budgets must be comma-separated integers >= 0 "
+                         f"(found {args.budgets!r})")
+    scenario = resolve_scenario(args.scenario)
+    start = time.perf_counter()
+    rows = run_benchmark([scenario], args.trials, budgets, args.out, jobs=args.jobs)
+    print(table1(rows))
+    print(f"{len(rows)} rows in {args.out} (results.json, results.csv, table1.md, "
+          f"fig3_{scenario.name}.png, al_ss_{scenario.name}.png) "
+          f"[{time.perf_counter() - start:.0f} s]")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``wsl-gym`` command, one subcommand per job."""
     parser = argparse.ArgumentParser(
@@ -242,6 +260,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", type=Path, default=None, help="also write the figures here")
     p.add_argument("--threads", type=int, default=jobs_default, help="torch threads")
     p.set_defaults(func=_cmd_seed)
+
+    p = sub.add_parser(
+        "benchmark",
+        help="run the paper's policies x budgets x trials, write tables and plots",
+        description="Evaluate every paper policy (Supervised, SS baseline, SS positives-only, "
+        "the five AL policies and each AL + SS positives-only) at each budget for each trial "
+        "on a scenario; write results.json/.csv, table1.md and the figures into --out (rows "
+        "of other scenarios already there are kept).",
+    )
+    p.add_argument("--scenario", default="large-shift", help="preset name or scenario dir")
+    p.add_argument("--trials", type=int, default=3, help="trials (episode and policy seeds)")
+    p.add_argument("--budgets", default="5,10,20,40,80", help="comma-separated budgets")
+    p.add_argument("--out", type=Path, default=Path("results"), help="output folder")
+    p.add_argument("--jobs", type=int, default=jobs_default, help="worker processes")
+    p.set_defaults(func=_cmd_benchmark)
 
     p = sub.add_parser(
         "demo",

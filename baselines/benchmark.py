@@ -1,0 +1,180 @@
+"""The paper's benchmark: every policy x budget x trial on a scenario, tables and plots.
+
+``run_benchmark`` evaluates the policies of :func:`paper_policies` (budget-free ones once
+per trial) with :func:`baselines.evaluation.run_episode`, in parallel over processes, and
+writes ``results.json``, ``results.csv``, ``table1.md`` and the figures
+(:mod:`baselines.plots`) into ``out``. Trial ``t`` resets its episode with seed ``t`` and
+seeds its policies with ``t``, so a rerun gives the same numbers.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import multiprocessing
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from baselines.evaluation import run_episode
+from baselines.policies import (
+    AdaptiveWindow,
+    CoinFlip,
+    Combined,
+    FixedWindow,
+    KMeans,
+    Policy,
+    SSBaseline,
+    SSPositives,
+    Supervised,
+    UniformRandom,
+)
+from wsl_gym._io import atomic_write_bytes, atomic_write_json
+from wsl_gym._progress import progress_bar
+
+__all__ = ["AL_POLICIES", "paper_policies", "run_benchmark", "table1"]
+
+AL_POLICIES: dict[str, Callable[[int], Policy]] = {
+    "uniform-random": lambda t: UniformRandom(seed=t),
+    "k-means": lambda t: KMeans(seed=t),
+    "coin-flip": lambda t: CoinFlip(seed=t),
+    "fixed-window": lambda t: FixedWindow(delta=6),
+    "adaptive-window": lambda t: AdaptiveWindow(alpha=0.5),
+}
+"""The five AL policies of Fig. 3 (pool-based first), by name, built for trial ``t``."""
+
+BUDGET_FREE: dict[str, Callable[[int], Policy]] = {
+    "supervised": lambda t: Supervised(),
+    "ss-baseline": lambda t: SSBaseline(),
+    "ss-positives": lambda t: SSPositives(),
+}
+
+
+def paper_policies() -> dict[str, tuple[Callable[[int], Policy], bool]]:
+    """Every policy of the benchmark: name -> (factory of trial, uses a budget)."""
+    out = {name: (make, False) for name, make in BUDGET_FREE.items()}
+    out.update({name: (make, True) for name, make in AL_POLICIES.items()})
+    for name, make in AL_POLICIES.items():
+        out[f"{name}+ss-positives"] = (
+            lambda t, make=make: Combined(make(t), SSPositives()), True)
+    return out
+
+
+_ENVS: dict = {}
+
+
+def _episode(job: tuple) -> dict:
+    """One (scenario, policy, budget, trial) episode in a worker (envs cached per worker)."""
+    import gymnasium as gym
+
+    import wsl_gym
+
+    scenario, name, budget, trial, settings = job
+    make, _ = paper_policies()[name]
+    policy = make(trial)
+    mode = policy.pseudo_label or "positives"
+    key = (str(scenario), mode)
+    if key not in _ENVS:
+        _ENVS[key] = gym.make(wsl_gym.ENV_IDS[0], scenario=scenario, pseudo_label=mode,
+                              **settings)
+    env = _ENVS[key]
+    # one env per worker and mode (its feature banks are large); the budget is per episode
+    env.unwrapped.config = replace(env.unwrapped.config, budget=budget)
+    row = run_episode(policy, env, seed=trial)
+    row.update({"scenario": Path(scenario).name, "policy": name, "budget": budget,
+                "trial": trial})
+    return row
+
+
+def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequence[int],
+                  out: str | Path, jobs: int = 2, settings: dict | None = None,
+                  policies: Sequence[str] | None = None, progress: bool = True) -> list[dict]:
+    """Run every policy (or those named in ``policies``) x budget x trial on each scenario;
+    write the results into ``out``. ``settings`` go to the env."""
+    settings = dict(settings or {})
+    known = paper_policies()
+    unknown = sorted(set(policies or ()) - set(known))
+    if unknown:
+        raise ValueError(f"unknown policies {unknown}; known: {sorted(known)}")
+    queue = []
+    for scenario in scenarios:
+        for name, (_, budgeted) in known.items():
+            if policies is not None and name not in policies:
+                continue
+            for b in (budgets if budgeted else [0]):
+                for t in range(trials):
+                    queue.append((str(scenario), name, int(b), t, settings))
+    start = time.perf_counter()
+    rows = _previous_rows(Path(out), {Path(s).name for s in scenarios})
+    with progress_bar(len(queue), "benchmark", enabled=progress) as bar:
+        if jobs == 1:
+            for job in queue:
+                rows.append(_episode(job))
+                bar.update()
+        else:
+            ctx = multiprocessing.get_context("forkserver")
+            with ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
+                for row in pool.map(_episode, queue):
+                    rows.append(row)
+                    bar.update()
+    write_results(rows, out, time.perf_counter() - start)
+    return rows
+
+
+def _previous_rows(out: Path, replaced: set[str]) -> list[dict]:
+    """Rows of an earlier run in ``out`` for other scenarios (kept, so one table covers
+    both presets)."""
+    path = out / "results.json"
+    if not path.exists():
+        return []
+    return [r for r in json.loads(path.read_text())["rows"] if r["scenario"] not in replaced]
+
+
+def write_results(rows: list[dict], out: str | Path, seconds: float) -> None:
+    """results.json, results.csv, table1.md and the figures of these rows."""
+    from baselines.plots import plot_al, plot_al_ss
+
+    out = Path(out)
+    atomic_write_json(out / "results.json", {"rows": rows, "seconds": seconds})
+    fields = ["scenario", "policy", "budget", "trial", "map_val", "map_test",
+              "queries_used", "pseudo_labeled", "return", "wall_seconds"]
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_bytes(out / "results.csv", buf.getvalue().encode())
+    atomic_write_bytes(out / "table1.md", table1(rows).encode())
+    for scenario in sorted({r["scenario"] for r in rows}):
+        plot_al(rows, scenario, out / f"fig3_{scenario}.png")
+        plot_al_ss(rows, scenario, out / f"al_ss_{scenario}.png")
+
+
+def _pm(values: list[float], scale: float = 100.0) -> str:
+    if not values:
+        return "n/a"
+    return f"{np.mean(values) * scale:.1f} ± {np.std(values) * scale:.1f}"
+
+
+def table1(rows: list[dict]) -> str:
+    """The paper's Table I layout: test mAP (×100) of Supervised, SS baseline and SS
+    positives-only, and the share of stream frames pseudo-labeled, mean ± std over trials."""
+    lines = ["| scenario | Supervised | SS baseline | SS positives-only | SS frames (baseline / "
+             "positives-only) |", "|---|---|---|---|---|"]
+    for scenario in sorted({r["scenario"] for r in rows}):
+        def of(name, key, scenario=scenario):
+            return [r[key] for r in rows if r["scenario"] == scenario and r["policy"] == name]
+
+        frames = {name: [r["pseudo_labeled"] / r["frames"] for r in rows
+                         if r["scenario"] == scenario and r["policy"] == name]
+                  for name in ("ss-baseline", "ss-positives")}
+        lines.append(f"| {scenario} | {_pm(of('supervised', 'map_test'))} | "
+                     f"{_pm(of('ss-baseline', 'map_test'))} | "
+                     f"{_pm(of('ss-positives', 'map_test'))} | "
+                     f"{_pm(frames['ss-baseline'], 100)}% / "
+                     f"{_pm(frames['ss-positives'], 100)}% |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,39 @@
+"""The benchmark writes its files, and a rerun with the same seeds gives the same numbers."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from baselines.benchmark import paper_policies, run_benchmark, table1
+
+POLICIES = ["supervised", "fixed-window", "adaptive-window+ss-positives"]
+
+
+def test_rerun_gives_the_same_numbers_and_all_files(tiny_features, tmp_path):
+    root = tiny_features[0].root
+    settings = {"retrain_every": 30}
+    a = run_benchmark([root], 1, [2], tmp_path / "a", jobs=1, settings=settings,
+                      policies=POLICIES, progress=False)
+    b = run_benchmark([root], 1, [2], tmp_path / "b", jobs=1, settings=settings,
+                      policies=POLICIES, progress=False)
+    assert len(a) == 3
+    for ra, rb in zip(a, b, strict=True):
+        for key in ("policy", "budget", "map_val", "map_test", "queries_used",
+                    "queried_frames", "pseudo_labeled"):
+            assert ra[key] == rb[key]
+    for name in ("results.json", "results.csv", "table1.md", "fig3_tiny.png",
+                 "al_ss_tiny.png"):
+        assert (tmp_path / "a" / name).stat().st_size > 0
+    assert len(json.loads((tmp_path / "a" / "results.json").read_text())["rows"]) == 3
+    assert "| tiny |" in table1(a)
+
+
+def test_every_paper_policy_is_listed_and_unknown_ones_refused(tmp_path):
+    names = set(paper_policies())
+    assert {"supervised", "ss-baseline", "ss-positives", "uniform-random", "k-means",
+            "coin-flip", "fixed-window", "adaptive-window"} <= names
+    assert sum(n.endswith("+ss-positives") for n in names) == 5
+    with pytest.raises(ValueError, match="unknown policies"):
+        run_benchmark(["x"], 1, [2], tmp_path, policies=["oracle"])
