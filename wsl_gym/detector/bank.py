@@ -119,11 +119,6 @@ class FrameExamples:
     positive_kernel: np.ndarray | None = None
     roi_kernel: np.ndarray | None = None
 
-    @property
-    def negatives(self) -> np.ndarray:
-        """Features ``(q, D)`` of the background candidates."""
-        return self.roi_features[self.negative_rois]
-
     def positive_rows(self, basis: FeatureBasis) -> np.ndarray:
         """Kernel rows of ``positives`` against ``basis``'s centres."""
         if self.positive_kernel is not None and self.basis is basis:

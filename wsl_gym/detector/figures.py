@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -48,15 +48,8 @@ def seed_figures(scenario_dir: str | Path, seeds: tuple[int, ...] | list[int] = 
         })
     summary = {key: {"mean": float(np.mean([r[key] for r in runs])),
                      "std": float(np.std([r[key] for r in runs]))} for key in SUMMARY_KEYS}
-    return {"scenario": scenario.name, "config": _plain(config), "runs": runs,
+    return {"scenario": scenario.name, "config": asdict(config), "runs": runs,
             "summary": summary}
-
-
-def _plain(config: DetectorConfig) -> dict:
-    out = {}
-    for key, value in vars(config).items():
-        out[key] = vars(value) if hasattr(value, "__dataclass_fields__") else value
-    return out
 
 
 def format_seed_figures(figures: dict) -> str:

@@ -256,7 +256,6 @@ class OnlineDetector:
         alpha = torch.linalg.solve_triangular(self.basis_.T, beta, upper=True)
         self.alpha_ = alpha.numpy()
         self._alpha32 = self.alpha_.astype(np.float32)
-        self._dirty = False
 
     def _max_score(self, K: np.ndarray) -> np.ndarray:
         return (K @ self._alpha32).max(1, initial=-np.inf) if len(K) else np.zeros(0)
@@ -294,7 +293,6 @@ class OnlineDetector:
             self._train_labels = [*self._train_labels, labels, np.full(n_neg, -1)]
             self.n_positives_ += len(labels)
             self.n_negatives_ += n_neg
-            self._dirty = True
         self._queue_pairs(examples)
         return self
 
@@ -319,7 +317,6 @@ class OnlineDetector:
             K, Y = (np.concatenate(parts) for parts in zip(*self._pending_rows, strict=True))
             self._accumulate(K, Y)
             self._pending_rows = []
-        if self._dirty:
             self._solve()
         self._flush_pairs()
         return self

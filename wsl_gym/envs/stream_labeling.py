@@ -219,10 +219,10 @@ class StreamLabelingEnv(gym.Env):
         thr = self.config.score_threshold
         confident = det.scores >= thr
         if confident.any():
-            self._civ_result = self.civ.validate(self.detector, i, self._stream.frames[i], det)
-            civ_score, civ_passed = self._civ_result.score, float(self._civ_result.passed)
+            civ = self.civ.validate(self.detector, i, self._stream.frames[i], det)
+            civ_score, civ_passed = civ.score, float(civ.passed)
         else:
-            self._civ_result, civ_score, civ_passed = None, 0.0, 0.0
+            civ_score, civ_passed = 0.0, 0.0
         top = det.scores[:5]
         counts = np.bincount(det.labels[:5], minlength=1).astype(np.float64)
         p = counts[counts > 0] / max(counts.sum(), 1)
@@ -373,4 +373,4 @@ class StreamLabelingEnv(gym.Env):
 
 
 _EPISODE_KEYS = ("_frames", "_t", "_map_val", "_queries", "_pseudo", "_pending", "_last_query",
-                 "_queried_features", "_last_action", "_detections", "_civ_result", "_obs")
+                 "_queried_features", "_last_action", "_detections", "_obs")

@@ -115,8 +115,15 @@ class CrossImageValidator:
         self._memory: OrderedDict[str, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._images: dict[Path, np.ndarray] = {}
         self._rows_basis = None
+        self._targets_of: dict[int, list[Frame]] = {}
         self._rows: OrderedDict[str, np.ndarray] = OrderedDict()
         self.extractions = 0
+
+    def _targets(self, c: int) -> list[Frame]:
+        """The labeled frames holding no object of class ``c`` (computed once per class)."""
+        if c not in self._targets_of:
+            self._targets_of[c] = [t for t in self.labeled if c not in t.labels]
+        return self._targets_of[c]
 
     def _image(self, path: Path) -> np.ndarray:
         if path not in self._images:
@@ -181,7 +188,7 @@ class CrossImageValidator:
         for k, d in enumerate(checked):
             c = int(detections.labels[d])
             box = detections.boxes[d]
-            targets = [t for t in self.labeled if c not in t.labels]
+            targets = self._targets(c)
             if not targets:
                 continue
             seed = (cfg.seed, int(frame_index), c, *(int(v) for v in np.round(box)))
