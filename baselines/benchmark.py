@@ -16,7 +16,6 @@ import multiprocessing
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -77,15 +76,14 @@ def _episode(job: tuple) -> dict:
     scenario, name, budget, trial, settings = job
     make, _ = paper_policies()[name]
     policy = make(trial)
-    mode = policy.pseudo_label or "positives"
-    key = (str(scenario), mode)
+    key = str(scenario)
     if key not in _ENVS:
-        _ENVS[key] = gym.make(wsl_gym.ENV_IDS[0], scenario=scenario, pseudo_label=mode,
-                              **settings)
-    env = _ENVS[key]
-    # one env per worker and mode (its feature banks are large); the budget is per episode
-    env.unwrapped.config = replace(env.unwrapped.config, budget=budget)
-    row = run_episode(policy, env, seed=trial)
+        _ENVS[key] = gym.make(wsl_gym.ENV_IDS[0], scenario=scenario, **settings)
+    # one env per worker (its feature banks are large), set per episode; only SS
+    # policies read CIV, so the others run without it
+    options = {"budget": budget, "pseudo_label": policy.pseudo_label or "positives",
+               "cross_validate": policy.pseudo_label is not None}
+    row = run_episode(policy, _ENVS[key], seed=trial, options=options)
     row.update({"scenario": Path(scenario).name, "policy": name, "budget": budget,
                 "trial": trial})
     return row
@@ -142,7 +140,8 @@ def write_results(rows: list[dict], out: str | Path, seconds: float) -> None:
     out = Path(out)
     atomic_write_json(out / "results.json", {"rows": rows, "seconds": seconds})
     fields = ["scenario", "policy", "budget", "trial", "map_val", "map_test",
-              "queries_used", "pseudo_labeled", "return", "wall_seconds"]
+              "queries_used", "pseudo_labeled", "pseudo_negatives",
+              "pseudo_negatives_on_objects", "return", "wall_seconds"]
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore")
     writer.writeheader()

@@ -29,10 +29,11 @@ class SB3Agent(Policy):
         return int(action)
 
 
-def run_episode(policy: Policy, env, seed: int) -> dict:
-    """One episode of ``policy`` on ``env`` from ``reset(seed=seed)``; its summary row."""
+def run_episode(policy: Policy, env, seed: int, options: dict | None = None) -> dict:
+    """One episode of ``policy`` on ``env`` from ``reset(seed=seed, options=options)``; its
+    summary row."""
     start = time.perf_counter()
-    obs, info = env.reset(seed=seed)
+    obs, info = env.reset(seed=seed, options=options)
     policy.reset(env)
     total, terminated, truncated = 0.0, False, False
     queried, pseudo, skipped = [], [], 0
@@ -51,6 +52,8 @@ def run_episode(policy: Policy, env, seed: int) -> dict:
         "policy": policy.name, "seed": seed, "map_val": info["map_val"],
         "map_test": info.get("map_test"), "queries_used": info["queries_used"],
         "pseudo_labeled": info["pseudo_labeled"], "return": total,
+        "pseudo_negatives": info["pseudo_negatives"],
+        "pseudo_negatives_on_objects": info["pseudo_negatives_on_objects"],
         "queried_frames": queried, "pseudo_label_actions": len(pseudo),
         "frames": len(queried) + len(pseudo) + skipped,
         "wall_seconds": time.perf_counter() - start,

@@ -3,7 +3,8 @@
 Every policy has ``reset(env)`` (per-episode state; pool-based policies read
 ``env.unwrapped.pool()`` there) and ``predict(obs, info) -> action`` (an
 :class:`~wsl_gym.envs.Action`). ``pseudo_label`` says which env setting an SS policy needs
-(``"all"``: the SS baseline, ``"positives"``: SS positives-only, ``None``: no SS).
+(``"all"``: the SS baseline, ``"positives"``: SS positives-only, ``None``: no SS, so
+no CIV either).
 Observation entries are read by name from
 :data:`wsl_gym.envs.stream_labeling.OBSERVATION_NAMES`.
 """
@@ -51,19 +52,22 @@ def _window(env) -> np.ndarray:
 
 class UniformRandom(Policy):
     """Pool-based: ``budget`` frames drawn uniformly among those whose seed top score is
-    below ``threshold`` (all frames when fewer qualify)."""
+    below ``threshold`` (default: the env's ``score_threshold``; all frames when fewer
+    qualify)."""
 
     name = "uniform-random"
 
-    def __init__(self, threshold: float = 0.5, seed: int = 0) -> None:
+    def __init__(self, threshold: float | None = None, seed: int = 0) -> None:
         self.threshold, self.seed = threshold, seed
         self._episode = 0
 
     def reset(self, env) -> None:
         pool = env.unwrapped.pool()
         frames = _window(env)
-        budget = env.unwrapped.config.budget
-        low = frames[pool.seed_max_scores[frames] < self.threshold]
+        budget = env.unwrapped.budget
+        threshold = (env.unwrapped.config.score_threshold if self.threshold is None
+                     else self.threshold)
+        low = frames[pool.seed_max_scores[frames] < threshold]
         candidates = low if len(low) >= budget else frames
         rng = np.random.default_rng((self.seed, self._episode))
         self._episode += 1
@@ -86,7 +90,7 @@ class KMeans(UniformRandom):
     def reset(self, env) -> None:
         pool = env.unwrapped.pool()
         frames = _window(env)
-        k = min(env.unwrapped.config.budget, len(frames))
+        k = min(env.unwrapped.budget, len(frames))
         self.chosen = set()
         if k == 0:
             return
@@ -159,7 +163,7 @@ class AdaptiveWindow(FixedWindow):
 
     def reset(self, env) -> None:
         super().reset(env)
-        k = max(env.unwrapped.config.budget, 1)
+        k = max(env.unwrapped.budget, 1)
         self.adaptive_delta = len(_window(env)) * self.alpha / k
 
     def _delta(self) -> float:

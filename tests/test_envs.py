@@ -85,6 +85,25 @@ def test_budget_masks_and_invalid_queries(root):
     assert info["invalid_action"] and info["queries_used"] == 2 and info["budget_left"] == 0
 
 
+def test_reset_options_set_this_episode_only(root):
+    env = make(root, budget=2)
+    u = env.unwrapped
+    _, info = env.reset(seed=0, options={"budget": 4, "cross_validate": False})
+    assert u.budget == 4 and info["budget_left"] == 4
+    for _ in range(4):
+        obs, _, _, _, info = env.step(Action.QUERY)
+        assert not info["invalid_action"] and obs[4] == obs[5] == 0  # no CIV
+    assert u.action_masks().tolist() == [True, False, True]
+    _, info = env.reset(seed=0)
+    assert u.budget == 2 and info["budget_left"] == 2
+    with pytest.raises(ValueError, match="budget"):
+        env.reset(seed=0, options={"budget": -1})
+    with pytest.raises(ValueError, match="pseudo_label"):
+        env.reset(seed=0, options={"pseudo_label": "some"})
+    with pytest.raises(ValueError, match="unknown reset options"):
+        env.reset(seed=0, options={"windw": 3})
+
+
 def test_bad_actions_raise(root):
     env = make(root)
     env.reset(seed=0)

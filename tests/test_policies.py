@@ -27,7 +27,8 @@ def fake_env(n=60, budget=5, seed=0):
     pool = StreamPool(rng.normal(size=(n, 8)).astype(np.float32),
                       rng.uniform(-1, 1, size=n).astype(np.float32),
                       tuple(f"f{i}" for i in range(n)))
-    inner = SimpleNamespace(config=SimpleNamespace(budget=budget), _frames=np.arange(n),
+    inner = SimpleNamespace(budget=budget, config=SimpleNamespace(score_threshold=0.0),
+                            _frames=np.arange(n),
                             pool=lambda: pool)
     return SimpleNamespace(unwrapped=inner)
 

@@ -73,29 +73,6 @@ def _as_scores(scores: ArrayLike, n: int) -> np.ndarray:
     return array
 
 
-def _nms_sorted(
-    boxes: np.ndarray, scores: np.ndarray, iou_threshold: float, max_output: int | None = None
-) -> np.ndarray:
-    """Greedy NMS of validated arrays; keeps indices in descending score, ties by index,
-    stopping once ``max_output`` boxes are kept."""
-    order = np.argsort(-scores, kind="stable")
-    keep = []
-    limit = len(order) if max_output is None else max_output
-    x1, y1, x2, y2 = boxes.T
-    areas = (x2 - x1 + 1) * (y2 - y1 + 1)
-    while order.size and len(keep) < limit:
-        best, rest = order[0], order[1:]
-        keep.append(best)
-        iw = np.minimum(x2[best], x2[rest]) - np.maximum(x1[best], x1[rest]) + 1
-        ih = np.minimum(y2[best], y2[rest]) - np.maximum(y1[best], y1[rest]) + 1
-        inter = np.maximum(iw, 0) * np.maximum(ih, 0)
-        union = areas[best] + areas[rest] - inter
-        with np.errstate(divide="ignore", invalid="ignore"):
-            iou = np.where(union > 0, inter / union, 0.0)
-        order = rest[iou <= iou_threshold]
-    return np.asarray(keep, dtype=np.int64)
-
-
 def nms(
     boxes: ArrayLike, scores: ArrayLike, iou_threshold: float, max_output: int | None = None
 ) -> np.ndarray:
@@ -106,7 +83,7 @@ def nms(
     ``max_output`` the result is the first ``max_output`` indices of the full result.
     """
     b = as_boxes(boxes)
-    return _nms_sorted(b, _as_scores(scores, len(b)), iou_threshold, max_output)
+    return batched_nms(b, scores, np.zeros(len(b), dtype=np.int64), iou_threshold, max_output)
 
 
 def batched_nms(

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from wsl_gym.data import load_scenario
-from wsl_gym.detector.online import DetectorConfig
+from wsl_gym.detector.online import DETECTION_THRESHOLD, DetectorConfig
 from wsl_gym.detector.protocol import oracle_detector, seed_detector, stream_report
 from wsl_gym.features.cache import load_features
 
@@ -21,7 +21,8 @@ SUMMARY_KEYS = ("seed_map_test", "oracle_map_test", "seed_map_val", "stream_miss
 
 def seed_figures(scenario_dir: str | Path, seeds: tuple[int, ...] | list[int] = (0, 1, 2),
                  config: DetectorConfig | None = None, progress: bool = True) -> dict:
-    """Seed and oracle test mAP and the seed's stream misses at 0.5, per detector seed."""
+    """Seed and oracle test mAP and the seed's stream misses at ``DETECTION_THRESHOLD``,
+    per detector seed."""
     scenario = load_scenario(scenario_dir)
     features = load_features(scenario)
     config = config or DetectorConfig()
@@ -61,14 +62,17 @@ def format_seed_figures(figures: dict) -> str:
         return f"{s[key]['mean']:{fmt}} ± {s[key]['std']:{fmt}}"
 
     objects = runs[0]["stream_objects"]
+    t = DETECTION_THRESHOLD
     lines = [
         f"scenario {figures['scenario']!r}, {len(runs)} seed(s) "
         f"({', '.join(str(r['seed']) for r in runs)})",
         f"  seed   test mAP  {pm('seed_map_test')}",
         f"  oracle test mAP  {pm('oracle_map_test')}   (seed + every stream frame labeled)",
         f"  seed   val  mAP  {pm('seed_map_val')}",
-        f"  stream objects missed at score 0.5: {pm('stream_missed', '.0f')} of {objects}; "
-        f"frames with a detection >= 0.5: {pm('stream_frames_with_detection', '.1%')}",
+        f"  stream objects missed at score {t:g}: {pm('stream_missed', '.0f')} of {objects}; "
+        f"frames with a detection >= {t:g}: {pm('stream_frames_with_detection', '.1%')} "
+        f"({runs[0]['stream_correct']} correct, {runs[0]['stream_false']} false, seed "
+        f"{runs[0]['seed']})",
         f"  seed fit {pm('fit_seconds', '.1f')} s",
     ]
     return "\n".join(lines)

@@ -35,7 +35,7 @@ it does not depend on the order in which frames were added between two retrains.
 Box refinement. :class:`~wsl_gym.detector.refine.BoxRefiner` per class (RoIs with IoU >
 0.6, R-CNN deltas, whitened targets, lambda = 1000, Cholesky), on the normalised features
 projected on their top ``refine_dims`` principal directions of the seed data (the full
-1,328 dims make each class's factorisation ~0.8 GFLOP, too slow to redo at every
+1,088 dims make each class's factorisation ~0.4 GFLOP, too slow to redo at every
 retrain); its incremental updates are exact.
 
 Prediction. Class scores of every proposal, the ``candidates`` best (proposal, class)
@@ -66,7 +66,7 @@ from wsl_gym.detector.minibootstrap import MinibootstrapConfig
 from wsl_gym.detector.refine import BoxRefiner
 from wsl_gym.metrics import DetectionMetrics, evaluate_detections
 
-__all__ = ["MODEL_VERSION", "DetectorConfig", "OnlineDetector"]
+__all__ = ["DETECTION_THRESHOLD", "MODEL_VERSION", "DetectorConfig", "OnlineDetector"]
 
 MODEL_VERSION = 1
 """Bumped whenever a change to this module changes the fitted model, so caches of pickled
@@ -110,6 +110,18 @@ class DetectorConfig:
             raise ValueError(f"positive_center_share must be in [0, 1] "
                              f"(found {self.positive_center_share})")
 
+
+DETECTION_THRESHOLD = 0.0
+"""Score at which a detection counts as confident (pseudo-labels, CIV, AL candidates).
+
+The paper uses 0.5, which assumes the classifiers fit their +-1 targets closely. Here the
+seed's own training positives score around 0.5-0.7 and new views of an object far lower
+(the features are EfficientNet-Lite0's, not Mask R-CNN's), so at 0.5 the seed has a
+detection on 1% of the large-shift stream frames and cross-image validation passes on
+almost none of them. 0 is the +-1 least-squares classifier's own decision boundary; there
+the seed's large-shift detections are still all correct (270 of 270 on every third stream
+frame) while it misses 84% of the objects, and 12% of the stream frames pass CIV: the
+paper's regime. Measured per threshold in the README (``wsl-gym seed``)."""
 
 PCA_ROWS = 10_000
 """Seed rows (sampled) whose principal directions the refiner's projection keeps."""
@@ -269,7 +281,8 @@ class OnlineDetector:
     def add(self, examples: FrameExamples,
             mode: Literal["all", "positives"] = "all") -> OnlineDetector:
         """Add one frame's examples (module docstring: the incremental rule); call
-        :meth:`retrain` to update the model. ``mode="positives"`` ignores its negatives."""
+        :meth:`retrain` to update the model. ``mode="positives"`` ignores its negatives.
+        ``last_added_negatives_``: the frame's RoIs (indices) that entered as negatives."""
         self._check_fitted()
         if mode not in ("all", "positives"):
             raise ValueError(f"mode must be 'all' or 'positives' (found {mode!r})")
@@ -280,12 +293,14 @@ class OnlineDetector:
         K_pos = examples.positive_rows(b) if len(labels) else np.zeros((0, b.n_centers))
         rows_K, rows_X = [K_pos], [b.normalise(examples.positives)]
         n_neg = 0
+        self.last_added_negatives_ = np.zeros(0, dtype=np.int64)
         if mode == "all" and len(examples.negative_rois):
             K_neg = examples.negative_rows(b)
             hard = np.flatnonzero(self._max_score(K_neg) > self.config.minibootstrap.hard)
             rows_K.append(K_neg[hard])
             rows_X.append(b.normalise(examples.roi_features[examples.negative_rois[hard]]))
             n_neg = len(hard)
+            self.last_added_negatives_ = examples.negative_rois[hard]
         if len(labels) + n_neg:
             self._pending_rows.append((np.concatenate(rows_K),
                                        _targets(labels, n_neg, self.n_classes)))
@@ -359,12 +374,12 @@ class OnlineDetector:
         self._check_fitted()
         return kernel_rows @ self._alpha32
 
-    def refine(self, features: np.ndarray, boxes: np.ndarray, label: int, width: int,
+    def refine(self, refine_features: np.ndarray, boxes: np.ndarray, label: int, width: int,
                height: int) -> np.ndarray:
-        """Boxes ``(n, 4)`` moved by class ``label``'s regressor and clipped to the image."""
+        """Boxes ``(n, 4)`` moved by class ``label``'s regressor and clipped to the image;
+        ``refine_features`` are ``basis_.refine_features(X)`` of their raw features."""
         self._check_fitted()
-        refined = self.refiner_.predict(self.basis_.refine_features(features), boxes,
-                                        np.full(len(boxes), label))
+        refined = self.refiner_.predict(refine_features, boxes, np.full(len(boxes), label))
         return clip_boxes(refined, width, height)
 
     def _check_bank(self, bank: FrameBank) -> None:

@@ -16,7 +16,7 @@ from wsl_gym._progress import progress_bar
 from wsl_gym.data.boxes import box_iou
 from wsl_gym.data.scenario import Scenario
 from wsl_gym.detector.bank import FrameBank, ground_truth_examples
-from wsl_gym.detector.online import DetectorConfig, OnlineDetector
+from wsl_gym.detector.online import DETECTION_THRESHOLD, DetectorConfig, OnlineDetector
 
 __all__ = ["StreamReport", "oracle_detector", "seed_detector", "stream_report"]
 
@@ -59,8 +59,8 @@ class StreamReport:
         return asdict(self)
 
 
-def stream_report(detector: OnlineDetector, bank: FrameBank, threshold: float = 0.5
-                  ) -> StreamReport:
+def stream_report(detector: OnlineDetector, bank: FrameBank,
+                  threshold: float = DETECTION_THRESHOLD) -> StreamReport:
     """Count detections >= ``threshold`` and missed objects over every frame of ``bank``."""
     frames = correct = false = objects = found = 0
     for i, frame in enumerate(bank.frames):

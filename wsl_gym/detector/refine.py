@@ -49,7 +49,7 @@ Centred scatters rather than raw sums ``sum x x^T`` avoid the cancellation of
 ``sum x x^T - n mu mu^T`` when the mean is large next to the spread.
 
 Cost: ``m D^2`` flops to accumulate a batch (``X^T X``), ``D^3 / 3`` per touched class to
-refactor; memory ``D^2`` floats per class (14 MB at D = 1,328). The ``(D, D)`` scatters are
+refactor; memory ``D^2`` floats per class (9.5 MB at D = 1,088). The ``(D, D)`` scatters are
 never modified in place, so :meth:`BoxRefiner.copy` shares them and copies only the small
 per-class arrays.
 """

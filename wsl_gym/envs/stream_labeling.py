@@ -11,9 +11,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from wsl_gym.data.boxes import box_iou
 from wsl_gym.data.images import read_image
 from wsl_gym.data.inspect import draw_boxes
-from wsl_gym.detector.online import DetectorConfig
+from wsl_gym.detector.online import DETECTION_THRESHOLD, DetectorConfig
 from wsl_gym.envs.assets import load_assets
 from wsl_gym.scoring.civ import CIVConfig, CrossImageValidator
 
@@ -41,8 +42,12 @@ class StreamLabelingConfig:
     ``retrain_every``: frames between retrains (and one at the end of the episode).
     ``window``: frames per episode (``None``: the whole stream; else a window whose start
     ``reset`` draws). ``score_threshold``: a detection counts (pseudo-labels, CIV, the
-    AL-candidate flag) at this score (the paper's 0.5). ``seed``: detector centres and CIV
-    trials. ``detector``, ``civ``: their configs.
+    AL-candidate flag) at this score (0, the classifiers' decision boundary; the paper's 0.5
+    assumes better-fitted scores, see
+    :data:`~wsl_gym.detector.online.DETECTION_THRESHOLD`). ``seed``: detector centres and
+    CIV trials. ``cross_validate``: run CIV on each frame's confident detections
+    (``False`` leaves the observation's ``civ_score`` and ``civ_passed`` at 0: for agents
+    that never pseudo-label, it saves the CIV work). ``detector``, ``civ``: their configs.
     """
 
     budget: int = 20
@@ -51,8 +56,9 @@ class StreamLabelingConfig:
     pseudo_label: Literal["positives", "all"] = "positives"
     retrain_every: int = 50
     window: int | None = None
-    score_threshold: float = 0.5
+    score_threshold: float = DETECTION_THRESHOLD
     seed: int = 0
+    cross_validate: bool = True
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     civ: CIVConfig = field(default_factory=CIVConfig)
 
@@ -78,6 +84,9 @@ class StreamPool:
     seed_max_scores: np.ndarray
     frame_ids: tuple[str, ...]
 
+
+EPISODE_SETTINGS = ("budget", "pseudo_label", "cross_validate")
+"""Settings that ``reset(options=...)`` may override for one episode."""
 
 OBSERVATION_NAMES = (
     "max_score", "mean_top5_score", "n_confident", "class_entropy", "civ_score",
@@ -127,8 +136,18 @@ class StreamLabelingEnv(gym.Env):
     mAP_val before)``; ``- label_cost`` at each query. Over an episode the rewards sum to
     ``reward_scale * (final val mAP - seed val mAP) - label_cost * queries``.
 
+    **reset options**: ``start`` (first frame of the window; drawn from the episode seed when
+    absent) and any of :data:`EPISODE_SETTINGS` (``budget``, ``pseudo_label``,
+    ``cross_validate``), which override the config for that episode only, so one env
+    (whose feature banks are large) serves a whole benchmark.
+
     **Episode end**: ``terminated`` after the last frame of the stream (or window); the
     env never truncates (wrap it in ``TimeLimit`` for that).
+
+    **CIV** (:mod:`wsl_gym.scoring.civ`) checks each confident detection by pasting the
+    pixels of its region proposal (the box its score was computed on, before box
+    refinement): the stitched images then depend only on the frame's fixed proposals and
+    are cached on disk across model updates and episodes.
 
     **Rendering** (``render_mode="rgb_array"``): the frame, upscaled to >= 480 px wide,
     with its 5 best detections >= ``score_threshold``, the CIV verdict, the last action and
@@ -136,7 +155,10 @@ class StreamLabelingEnv(gym.Env):
 
     **info** every step: ``frame_index``, ``map_val``, ``queries_used``, ``budget_left``,
     ``pseudo_labeled``, ``ap_gain`` (the mAP part of this step's reward, unscaled),
-    ``invalid_action``, ``civ_passed``; at the end also ``map_test``.
+    ``invalid_action``, ``civ_passed``, and two diagnostics an agent must not use (they
+    read the hidden ground truth): ``pseudo_negatives`` (background RoIs added as negatives
+    by pseudo-labels so far) and ``pseudo_negatives_on_objects`` (those with IoU >= 0.5
+    with a hidden object: the SS baseline's false negatives); at the end also ``map_test``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -170,6 +192,7 @@ class StreamLabelingEnv(gym.Env):
         self._seed_map_val = self.seed_detector.evaluate(self._val).map
         self._civ = None
         self.detector = None
+        self._episode = self.config
 
     @property
     def civ(self) -> CrossImageValidator:
@@ -198,12 +221,19 @@ class StreamLabelingEnv(gym.Env):
                                  f"(found {start})")
         else:
             start = int(self.np_random.integers(0, n - length + 1))
+        unknown = sorted(set(options) - {"start", *EPISODE_SETTINGS})
+        if unknown:
+            raise ValueError(f"unknown reset options {unknown}; known: "
+                             f"{['start', *EPISODE_SETTINGS]}")
+        self._episode = replace(self.config, **{k: options[k] for k in EPISODE_SETTINGS
+                                                if k in options})
         self._frames = np.arange(start, start + length)
         self._t = 0
         self.detector = self.seed_detector.copy()
         self._map_val = self._seed_map_val
         self._queries = 0
         self._pseudo = 0
+        self._negatives = self._negatives_on_objects = 0
         self._pending = False
         self._last_query = -1
         self._queried_features: list[np.ndarray] = []
@@ -218,8 +248,11 @@ class StreamLabelingEnv(gym.Env):
         self._detections = det
         thr = self.config.score_threshold
         confident = det.scores >= thr
-        if confident.any():
-            civ = self.civ.validate(self.detector, i, self._stream.frames[i], det)
+        if confident.any() and self._episode.cross_validate:
+            # CIV crops each detection's proposal (the pixels the classifier scored), so
+            # the stitched images do not move with the refiner and stay cached
+            proposals = replace(det, boxes=self._stream.proposals(i)[0][det.rois])
+            civ = self.civ.validate(self.detector, i, self._stream.frames[i], proposals)
             civ_score, civ_passed = civ.score, float(civ.passed)
         else:
             civ_score, civ_passed = 0.0, 0.0
@@ -236,7 +269,7 @@ class StreamLabelingEnv(gym.Env):
         else:
             novelty = 1.0
         since = self._t - self._last_query if self._last_query >= 0 else self._t
-        budget = self.config.budget
+        budget = self._episode.budget
         obs = np.array([
             top[0] if len(top) else -2.0, top.mean() if len(top) else -2.0,
             confident.sum() / MAX_CONFIDENT, entropy, civ_score, civ_passed,
@@ -245,9 +278,15 @@ class StreamLabelingEnv(gym.Env):
         ], dtype=np.float32)
         self._obs = np.clip(obs, _LOW, _HIGH)
 
+    @property
+    def budget(self) -> int:
+        """This episode's query budget (``options["budget"]`` of ``reset``, else
+        ``config.budget``)."""
+        return self._episode.budget
+
     def action_masks(self) -> np.ndarray:
         """Valid actions now, ``(3,)`` bool: query is hidden once the budget is spent."""
-        return np.array([True, self._queries < self.config.budget, True])
+        return np.array([True, self._queries < self._episode.budget, True])
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
         if self.detector is None:
@@ -258,7 +297,7 @@ class StreamLabelingEnv(gym.Env):
         cfg = self.config
         i = int(self._frames[self._t])
         reward, invalid = 0.0, False
-        if action == Action.QUERY and self._queries >= cfg.budget:
+        if action == Action.QUERY and self._queries >= self._episode.budget:
             action, invalid = Action.SKIP, True
         if action == Action.QUERY:
             self.detector.add(self._stream.ground_truth(i))
@@ -270,9 +309,10 @@ class StreamLabelingEnv(gym.Env):
         elif action == Action.PSEUDO_LABEL:
             examples = self._stream.pseudo(i, self._detections, cfg.score_threshold)
             if len(examples.positive_labels):
-                self.detector.add(examples, mode=cfg.pseudo_label)
+                self.detector.add(examples, mode=self._episode.pseudo_label)
                 self._pseudo += 1
                 self._pending = True
+                self._count_negatives_on_objects(i)
         self._last_action = int(action)
         self._t += 1
         terminated = self._t == len(self._frames)
@@ -289,6 +329,16 @@ class StreamLabelingEnv(gym.Env):
         else:
             self._observe()
         return self._obs.copy(), float(reward), terminated, False, info
+
+    def _count_negatives_on_objects(self, i: int) -> None:
+        """Diagnostics (never observed): pseudo-label negatives lying on a hidden object
+        (IoU >= 0.5 with a ground-truth box of frame ``i``), the SS baseline's harm."""
+        added = self.detector.last_added_negatives_
+        frame = self._stream.frames[i]
+        self._negatives += len(added)
+        if len(added) and len(frame.boxes):
+            iou = box_iou(self._stream.proposals(i)[0][added], frame.boxes)
+            self._negatives_on_objects += int((iou.max(1) >= 0.5).sum())
 
     def _check_action(self, action) -> Action:
         a = np.asarray(action)
@@ -307,11 +357,13 @@ class StreamLabelingEnv(gym.Env):
             "frame_index": int(self._frames[t]),
             "map_val": float(self._map_val),
             "queries_used": self._queries,
-            "budget_left": self.config.budget - self._queries,
+            "budget_left": self._episode.budget - self._queries,
             "pseudo_labeled": self._pseudo,
             "ap_gain": float(gain),
             "invalid_action": invalid,
             "civ_passed": bool(self._obs[5]),
+            "pseudo_negatives": self._negatives,
+            "pseudo_negatives_on_objects": self._negatives_on_objects,
         }
 
     # --- views ------------------------------------------------------------------------
@@ -348,7 +400,7 @@ class StreamLabelingEnv(gym.Env):
         verdict = ("CIV pass" if self._obs[5] else "CIV fail") if len(keep) else "no det"
         last = "-" if self._last_action is None else Action(self._last_action).name.lower()
         cv2.putText(image, f"{verdict} | last: {last} | budget {self._queries}/"
-                    f"{self.config.budget}", (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                    f"{self._episode.budget}", (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
                     (255, 255, 0), 1, cv2.LINE_AA)
         return image
 
@@ -372,5 +424,6 @@ class StreamLabelingEnv(gym.Env):
             vars(self).update(episode)
 
 
-_EPISODE_KEYS = ("_frames", "_t", "_map_val", "_queries", "_pseudo", "_pending", "_last_query",
-                 "_queried_features", "_last_action", "_detections", "_obs")
+_EPISODE_KEYS = ("_episode", "_frames", "_t", "_map_val", "_queries", "_pseudo", "_negatives",
+                 "_negatives_on_objects", "_pending",
+                 "_last_query", "_queried_features", "_last_action", "_detections", "_obs")

@@ -9,14 +9,17 @@ the stitched image and score its RoIs with the current detector; the trial succe
 the top-scoring RoI for ``c`` scores > ``threshold`` and its refined box has IoU > 0.5
 with the pasted box. A detection passes at >= ``min_successes`` (3 of 5); its consistency
 is the mean score of its successful trials (0 when none); the frame's CIV score is the
-mean consistency over its detections, and the frame passes when all of them do.
+mean consistency over its detections, and the frame passes when all of them do. Only the
+``max_detections`` (5) best detections of a frame are checked: SSM checks every one, but
+a weak model can have dozens above a low threshold, each costing 5 extractions.
 
 The stitched image depends only on (source frame, pasted pixel box, target image,
-position, size), never on the model, so its RoI boxes and features are cached (in memory,
-and on disk under ``cache_dir`` when given); with the cache warm, CIV of a frame costs
-kernel evaluations only. Trial draws come from a generator seeded by (``seed``, frame
-index, detection box, class): the same frame and detection give the same trials, with or
-without the cache.
+position, size), never on the model, so its RoI boxes and features are cached on disk
+under ``cache_dir`` (when given), and their kernel rows against the seed's Nyström centres
+(which every copy and update of that seed keeps) in memory: with the cache warm, a trial
+costs one product with the current model's coefficients. Trial draws come from a
+generator seeded by (``seed``, frame index, detection box, class): the same frame and
+detection give the same trials, with or without the cache.
 """
 
 from __future__ import annotations
@@ -44,7 +47,9 @@ __all__ = ["CIVConfig", "CIVResult", "CrossImageValidator", "paste"]
 @dataclass(frozen=True)
 class CIVConfig:
     """SSM's constants: 5 trials, pass at 3 successes, score and IoU thresholds 0.5,
-    resize to 0.6 outside [0.2, 0.6]; ``seed`` drives every trial."""
+    resize to 0.6 outside [0.2, 0.6]; ``seed`` drives every trial. ``max_detections``:
+    only a frame's best confident detections are checked (each costs ``trials``
+    extractions the first time; a weak model can have dozens above the threshold)."""
 
     trials: int = 5
     min_successes: int = 3
@@ -52,14 +57,16 @@ class CIVConfig:
     iou: float = 0.5
     min_size: float = 0.2
     max_size: float = 0.6
+    max_detections: int = 5
     seed: int = 0
 
 
 @dataclass(frozen=True)
 class CIVResult:
-    """CIV of one frame: per checked detection (those >= threshold) its ``successes``,
-    ``consistency`` and ``passed``; ``score`` (mean consistency, 0 without detections) and
-    ``passed`` (every detection passed and there is at least one)."""
+    """CIV of one frame: per checked detection (the ``max_detections`` best of those >=
+    threshold) its ``successes``, ``consistency`` and ``passed``; ``score`` (mean
+    consistency, 0 without detections) and ``passed`` (every checked detection passed and
+    there is at least one)."""
 
     detections: np.ndarray
     successes: np.ndarray
@@ -87,9 +94,11 @@ def paste(target: np.ndarray, crop: np.ndarray, rng: np.random.Generator,
     return out, np.array([x, y, x + w - 1, y + h - 1], dtype=np.float64)
 
 
-MEMORY_ENTRIES = 2000
-"""Stitched images kept in memory (each ~0.8 MB of features + ~1.2 MB of kernel rows);
-older ones are dropped first and re-read from the disk cache when needed."""
+MEMORY_ENTRIES = 4000
+"""Stitched images whose scoring inputs (kernel rows against the seed's centres and
+refinement features: ~1.5 MB at M = 1,000) are kept in memory, about the confident
+detections of a 1,500-frame stream; older ones are dropped first and rebuilt
+from the disk cache of stitched RoIs when needed."""
 
 
 def _bounded_put(store: OrderedDict, key: str, value) -> None:
@@ -112,11 +121,10 @@ class CrossImageValidator:
         self.labeled = tuple(labeled)
         self.config = config or CIVConfig()
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
-        self._memory: OrderedDict[str, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._images: dict[Path, np.ndarray] = {}
         self._rows_basis = None
         self._targets_of: dict[int, list[Frame]] = {}
-        self._rows: OrderedDict[str, np.ndarray] = OrderedDict()
+        self._rows: OrderedDict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
         self.extractions = 0
 
     def _targets(self, c: int) -> list[Frame]:
@@ -130,10 +138,11 @@ class CrossImageValidator:
             self._images[path] = read_image(path)
         return self._images[path]
 
-    def _stitched_rois(self, frame: Frame, box: np.ndarray, target: Frame,
-                       rng: np.random.Generator
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
-        """(pasted box, RoI boxes (P, 4), RoI features (P, D), cache key) of one trial."""
+    def _stitched_rois(self, detector: OnlineDetector, frame: Frame, box: np.ndarray,
+                       target: Frame, rng: np.random.Generator
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(pasted box, RoI boxes (P, 4), their kernel rows against ``detector``'s centres
+        (P, M) and refinement features (P, r)) of one trial."""
         x1, y1, x2, y2 = (int(v) for v in np.round(box))
         source = self._image(frame.image_path)
         x1, y1 = max(x1, 0), max(y1, 0)
@@ -144,10 +153,15 @@ class CrossImageValidator:
         key = hashlib.sha256(repr((str(frame.image_path), (x1, y1, x2, y2),
                                    str(target.image_path), pasted.tolist())).encode()
                              ).hexdigest()[:32]
-        if key not in self._memory:
-            _bounded_put(self._memory, key, self._load(key) or self._extract(key, stitched))
-        boxes, feats = self._memory[key]
-        return pasted, boxes, feats, key
+        basis = detector.basis_
+        if self._rows_basis is not basis:  # every copy and update of a seed shares its basis
+            self._rows_basis, self._rows = basis, OrderedDict()
+        if key not in self._rows:
+            boxes, feats = self._load(key) or self._extract(key, stitched)
+            _bounded_put(self._rows, key, (boxes, basis.kernel_rows(feats),
+                                           basis.refine_features(feats)))
+        boxes, K, R = self._rows[key]
+        return pasted, boxes, K, R
 
     def _load(self, key: str) -> tuple[np.ndarray, np.ndarray] | None:
         if self.cache_dir is None:
@@ -168,21 +182,13 @@ class CrossImageValidator:
             atomic_write_bytes(self.cache_dir / f"{key}.npz", buf.getvalue())
         return boxes, feats
 
-    def _kernel_rows(self, detector: OnlineDetector, key: str, feats: np.ndarray) -> np.ndarray:
-        """Kernel rows of a stitched image's RoIs against ``detector``'s fixed centres,
-        kept per basis (every copy and update of one seed model shares its basis)."""
-        basis = detector.basis_
-        if self._rows_basis is not basis:
-            self._rows_basis, self._rows = basis, OrderedDict()
-        if key not in self._rows:
-            _bounded_put(self._rows, key, basis.kernel_rows(feats))
-        return self._rows[key]
-
     def validate(self, detector: OnlineDetector, frame_index: int, frame: Frame,
                  detections: Detections) -> CIVResult:
         """CIV of ``frame`` (index ``frame_index`` of its split) and its ``detections``."""
         cfg = self.config
-        checked = np.flatnonzero(detections.scores >= cfg.threshold)
+        confident = np.flatnonzero(detections.scores >= cfg.threshold)
+        checked = confident[np.argsort(-detections.scores[confident], kind="stable")]
+        checked = checked[:cfg.max_detections]
         successes = np.zeros(len(checked), dtype=np.int64)
         consistency = np.zeros(len(checked))
         for k, d in enumerate(checked):
@@ -196,12 +202,11 @@ class CrossImageValidator:
             scores = []
             for _ in range(cfg.trials):
                 target = targets[int(rng.integers(len(targets)))]
-                pasted, boxes, feats, key = self._stitched_rois(frame, box, target, rng)
-                K = self._kernel_rows(detector, key, feats)
+                pasted, boxes, K, R = self._stitched_rois(detector, frame, box, target, rng)
                 s = detector.score_rows(K)[:, c]
                 top = int(np.argmax(s))
-                refined = detector.refine(feats[top:top + 1], boxes[top:top + 1], c,
-                                          target.width, target.height)
+                refined = detector.refine(R[top:top + 1], boxes[top:top + 1], c, target.width,
+                                          target.height)
                 if s[top] > cfg.threshold and box_iou(refined, pasted[None])[0, 0] > cfg.iou:
                     scores.append(float(s[top]))
             successes[k] = len(scores)
