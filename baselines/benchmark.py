@@ -3,8 +3,10 @@
 ``run_benchmark`` evaluates the policies of :func:`paper_policies` (budget-free ones once
 per trial) with :func:`baselines.evaluation.run_episode`, in parallel over processes, and
 writes ``results.json``, ``results.csv``, ``table1.md`` and the figures
-(:mod:`baselines.plots`) into ``out``. Trial ``t`` resets its episode with seed ``t`` and
-seeds its policies with ``t``, so a rerun gives the same numbers.
+(:mod:`baselines.plots`) into ``out``. Trial ``t`` fits its seed model with detector seed
+``t`` (Nyström centres, Minibootstrap order: the paper's trials), resets its episodes with
+seed ``t`` and seeds its policies with ``t``, so a rerun gives the same numbers. Jobs run
+in trial order and each worker keeps one env (its feature banks are large).
 """
 
 from __future__ import annotations
@@ -76,9 +78,11 @@ def _episode(job: tuple) -> dict:
     scenario, name, budget, trial, settings = job
     make, _ = paper_policies()[name]
     policy = make(trial)
-    key = str(scenario)
+    key = (str(scenario), trial)
     if key not in _ENVS:
-        _ENVS[key] = gym.make(wsl_gym.ENV_IDS[0], scenario=scenario, **settings)
+        _ENVS.clear()  # one env at a time: the queue is ordered by trial
+        _ENVS[key] = gym.make(wsl_gym.ENV_IDS[0], scenario=scenario,
+                              **{"seed": trial, **settings})
     # one env per worker (its feature banks are large), set per episode; only SS
     # policies read CIV, so the others run without it
     options = {"budget": budget, "pseudo_label": policy.pseudo_label or "positives",
@@ -93,7 +97,8 @@ def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequenc
                   out: str | Path, jobs: int = 2, settings: dict | None = None,
                   policies: Sequence[str] | None = None, progress: bool = True) -> list[dict]:
     """Run every policy (or those named in ``policies``) x budget x trial on each scenario;
-    write the results into ``out``. ``settings`` go to the env."""
+    write the results into ``out`` (the rows finished so far stay in
+    ``results.partial.json`` until the run ends). ``settings`` go to the env."""
     settings = dict(settings or {})
     known = paper_policies()
     unknown = sorted(set(policies or ()) - set(known))
@@ -101,26 +106,32 @@ def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequenc
         raise ValueError(f"unknown policies {unknown}; known: {sorted(known)}")
     queue = []
     for scenario in scenarios:
-        for name, (_, budgeted) in known.items():
-            if policies is not None and name not in policies:
-                continue
-            for b in (budgets if budgeted else [0]):
-                for t in range(trials):
+        for t in range(trials):
+            for name, (_, budgeted) in known.items():
+                if policies is not None and name not in policies:
+                    continue
+                for b in (budgets if budgeted else [0]):
                     queue.append((str(scenario), name, int(b), t, settings))
     start = time.perf_counter()
     rows = _previous_rows(Path(out), {Path(s).name for s in scenarios})
+    partial = Path(out) / "results.partial.json"
+
+    def done(row: dict) -> None:  # finished rows survive an interrupted run
+        rows.append(row)
+        atomic_write_json(partial, {"rows": rows})
+        bar.update()
+
     with progress_bar(len(queue), "benchmark", enabled=progress) as bar:
         if jobs == 1:
             for job in queue:
-                rows.append(_episode(job))
-                bar.update()
+                done(_episode(job))
         else:
             ctx = multiprocessing.get_context("forkserver")
             with ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
                 for row in pool.map(_episode, queue):
-                    rows.append(row)
-                    bar.update()
+                    done(row)
     write_results(rows, out, time.perf_counter() - start)
+    partial.unlink()
     return rows
 
 
@@ -148,7 +159,7 @@ def write_results(rows: list[dict], out: str | Path, seconds: float) -> None:
     writer.writerows(rows)
     atomic_write_bytes(out / "results.csv", buf.getvalue().encode())
     atomic_write_bytes(out / "table1.md", table1(rows).encode())
-    for scenario in sorted({r["scenario"] for r in rows}):
+    for scenario in sorted({r["scenario"] for r in rows if r["budget"]}):
         plot_al(rows, scenario, out / f"fig3_{scenario}.png")
         plot_al_ss(rows, scenario, out / f"al_ss_{scenario}.png")
 
@@ -159,11 +170,21 @@ def _pm(values: list[float], scale: float = 100.0) -> str:
     return f"{np.mean(values) * scale:.1f} ± {np.std(values) * scale:.1f}"
 
 
+def _on_objects(rows: list[dict], scenario: str) -> str:
+    """Negatives of the SS baseline on hidden objects, of all its negatives (all trials)."""
+    picked = [r for r in rows if r["scenario"] == scenario and r["policy"] == "ss-baseline"]
+    total = sum(r.get("pseudo_negatives", 0) for r in picked)
+    on = sum(r.get("pseudo_negatives_on_objects", 0) for r in picked)
+    return f"{on} of {total} ({100 * on / total:.0f}%)" if total else "n/a"
+
+
 def table1(rows: list[dict]) -> str:
     """The paper's Table I layout: test mAP (×100) of Supervised, SS baseline and SS
-    positives-only, and the share of stream frames pseudo-labeled, mean ± std over trials."""
+    positives-only, and the share of stream frames pseudo-labeled, mean ± std over trials;
+    also the share of the SS baseline's negatives that lie on a hidden object."""
     lines = ["| scenario | Supervised | SS baseline | SS positives-only | SS frames (baseline / "
-             "positives-only) |", "|---|---|---|---|---|"]
+             "positives-only) | SS baseline negatives on hidden objects |",
+             "|---|---|---|---|---|---|"]
     for scenario in sorted({r["scenario"] for r in rows}):
         def of(name, key, scenario=scenario):
             return [r[key] for r in rows if r["scenario"] == scenario and r["policy"] == name]
@@ -175,5 +196,6 @@ def table1(rows: list[dict]) -> str:
                      f"{_pm(of('ss-baseline', 'map_test'))} | "
                      f"{_pm(of('ss-positives', 'map_test'))} | "
                      f"{_pm(frames['ss-baseline'], 100)}% / "
-                     f"{_pm(frames['ss-positives'], 100)}% |")
+                     f"{_pm(frames['ss-positives'], 100)}% | "
+                     f"{_on_objects(rows, scenario)} |")
     return "\n".join(lines) + "\n"

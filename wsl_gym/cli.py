@@ -182,7 +182,10 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
                          f"(found {args.budgets!r})")
     scenario = resolve_scenario(args.scenario)
     start = time.perf_counter()
-    rows = run_benchmark([scenario], args.trials, budgets, args.out, jobs=args.jobs)
+    policies = None if args.policies is None else [
+        name.strip() for name in args.policies.split(",") if name.strip()]
+    rows = run_benchmark([scenario], args.trials, budgets, args.out, jobs=args.jobs,
+                         policies=policies)
     print(table1(rows))
     print(f"{len(rows)} rows in {args.out} (results.json, results.csv, table1.md, "
           f"fig3_{scenario.name}.png, al_ss_{scenario.name}.png) "
@@ -286,6 +289,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--budgets", default="5,10,20,40,80", help="comma-separated budgets")
     p.add_argument("--out", type=Path, default=Path("results"), help="output folder")
     p.add_argument("--jobs", type=int, default=jobs_default, help="worker processes")
+    p.add_argument("--policies", default=None,
+                   help="comma-separated policy names (default: all of them)")
     p.set_defaults(func=_cmd_benchmark)
 
     p = sub.add_parser(

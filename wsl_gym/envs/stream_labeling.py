@@ -44,8 +44,10 @@ class StreamLabelingConfig:
     ``reset`` draws). ``score_threshold``: a detection counts (pseudo-labels, CIV, the
     AL-candidate flag) at this score (0, the classifiers' decision boundary; the paper's 0.5
     assumes better-fitted scores, see
-    :data:`~wsl_gym.detector.online.DETECTION_THRESHOLD`). ``seed``: detector centres and
-    CIV trials. ``cross_validate``: run CIV on each frame's confident detections
+    :data:`~wsl_gym.detector.online.DETECTION_THRESHOLD`). ``seed``: the seed model's
+    (Nyström centres, Minibootstrap order; each seed is fitted once and cached). CIV's
+    trials draw from ``civ.seed``, fixed by default, so the disk cache of stitched images
+    serves every detector seed. ``cross_validate``: run CIV on each frame's confident detections
     (``False`` leaves the observation's ``civ_score`` and ``civ_passed`` at 0: for agents
     that never pseudo-label, it saves the CIV work). ``detector``, ``civ``: their configs.
     """
@@ -201,7 +203,7 @@ class StreamLabelingEnv(gym.Env):
             from wsl_gym.features.extractor import FeatureExtractor
 
             self._civ = CrossImageValidator(FeatureExtractor(), self.scenario.labeled,
-                                            replace(self.config.civ, seed=self.config.seed,
+                                            replace(self.config.civ,
                                                     threshold=self.config.score_threshold),
                                             self.scenario.root / "features" / "civ")
         return self._civ
