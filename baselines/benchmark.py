@@ -15,6 +15,7 @@ import csv
 import io
 import json
 import multiprocessing
+import os
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -67,6 +68,13 @@ def paper_policies() -> dict[str, tuple[Callable[[int], Policy], bool]]:
 
 
 _ENVS: dict = {}
+
+
+def _set_threads(threads: int) -> None:
+    """Worker initialiser: torch threads per worker (workers x threads <= cores)."""
+    import torch
+
+    torch.set_num_threads(threads)
 
 
 def _episode(job: tuple) -> dict:
@@ -127,7 +135,9 @@ def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequenc
                 done(_episode(job))
         else:
             ctx = multiprocessing.get_context("forkserver")
-            with ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
+            threads = max(1, (os.cpu_count() or 1) // jobs)  # no oversubscription
+            with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_set_threads,
+                                     initargs=(threads,)) as pool:
                 for row in pool.map(_episode, queue):
                     done(row)
     write_results(rows, out, time.perf_counter() - start)

@@ -42,14 +42,9 @@ def _cmd_show_scenario(args: argparse.Namespace) -> int:
     return 0
 
 
-DEMO_BUDGETS = (5, 20, 80)
-"""Query budgets of the demo's short benchmark."""
-
-
 def _cmd_demo(args: argparse.Namespace) -> int:
     import torch
 
-    from baselines.benchmark import run_benchmark, table1
     from wsl_gym._io import atomic_write_json, atomic_write_png
     from wsl_gym.data import load_scenario
     from wsl_gym.data.inspect import contact_sheet, format_stats, split_stats
@@ -62,31 +57,24 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     root = out / "scenarios" / args.preset
     start = time.perf_counter()
     make_scenario(args.preset, root, seed=args.seed, n_jobs=args.jobs)
-    print(f"[1/5] scenario {args.preset!r} ready in {root} ({time.perf_counter() - start:.1f} s)")
+    print(f"[1/4] scenario {args.preset!r} ready in {root} ({time.perf_counter() - start:.1f} s)")
     scenario = load_scenario(root)
     print(format_stats(scenario, split_stats(scenario)))
     sheet = out / f"sheet_{args.preset}.png"
     atomic_write_png(sheet, contact_sheet(scenario))
-    print(f"[2/5] contact sheet written to {sheet}")
+    print(f"[2/4] contact sheet written to {sheet}")
     start = time.perf_counter()
     prepare_features(scenario)
     feats = load_features(scenario)
     dim = feats["labeled"].roi_features.shape[-1]
-    print(f"[3/5] features ready in {root / 'features'} ({time.perf_counter() - start:.1f} s; "
+    print(f"[3/4] features ready in {root / 'features'} ({time.perf_counter() - start:.1f} s; "
           f"{feats['labeled'].roi_features.shape[1]} proposals x {dim} dims per image)")
     start = time.perf_counter()
     figures = seed_figures(root, seeds=[0])
     atomic_write_json(out / f"seed_{args.preset}.json", figures)
-    print(f"[4/5] seed and oracle detectors ({time.perf_counter() - start:.1f} s; figures in "
+    print(f"[4/4] seed and oracle detectors ({time.perf_counter() - start:.1f} s; figures in "
           f"{out / f'seed_{args.preset}.json'})")
     print(format_seed_figures(figures))
-    start = time.perf_counter()
-    bench = out / "benchmark"
-    rows = run_benchmark([root], trials=1, budgets=DEMO_BUDGETS, out=bench, jobs=args.jobs)
-    print(f"[5/5] benchmark: every paper policy, 1 trial, budgets "
-          f"{', '.join(map(str, DEMO_BUDGETS))} ({time.perf_counter() - start:.0f} s; "
-          f"results, table1.md and plots in {bench})")
-    print(table1(rows))
     return 0
 
 
@@ -297,9 +285,8 @@ def build_parser() -> argparse.ArgumentParser:
         "demo",
         help="the main job on the built-in synthetic scenario",
         description="Make the default scenario (cached), draw its contact "
-        "sheet, print its statistics, prepare its feature cache, fit the seed detector, "
-        "print its seed and oracle test mAP, and run a short benchmark of the paper's "
-        "policies (1 trial, budgets 5, 20, 80) that prints Table I.",
+        "sheet, print its statistics, prepare its feature cache, fit the seed detector "
+        "and print its seed and oracle test mAP.",
     )
     p.add_argument("--preset", default="large-shift", help="scenario preset (default large-shift)")
     p.add_argument("--seed", type=int, default=0, help="rendering seed")
