@@ -174,10 +174,10 @@ def write_results(rows: list[dict], out: str | Path, seconds: float) -> None:
         plot_al_ss(rows, scenario, out / f"al_ss_{scenario}.png")
 
 
-def _pm(values: list[float], scale: float = 100.0) -> str:
+def _pm(values: list[float], scale: float = 100.0, unit: str = "") -> str:
     if not values:
         return "n/a"
-    return f"{np.mean(values) * scale:.1f} ± {np.std(values) * scale:.1f}"
+    return f"{np.mean(values) * scale:.1f} ± {np.std(values) * scale:.1f}{unit}"
 
 
 def _on_objects(rows: list[dict], scenario: str) -> str:
@@ -205,7 +205,7 @@ def table1(rows: list[dict]) -> str:
         lines.append(f"| {scenario} | {_pm(of('supervised', 'map_test'))} | "
                      f"{_pm(of('ss-baseline', 'map_test'))} | "
                      f"{_pm(of('ss-positives', 'map_test'))} | "
-                     f"{_pm(frames['ss-baseline'], 100)}% / "
-                     f"{_pm(frames['ss-positives'], 100)}% | "
+                     f"{_pm(frames['ss-baseline'], 100, '%')} / "
+                     f"{_pm(frames['ss-positives'], 100, '%')} | "
                      f"{_on_objects(rows, scenario)} |")
     return "\n".join(lines) + "\n"
