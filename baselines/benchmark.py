@@ -3,7 +3,9 @@
 ``run_benchmark`` evaluates the policies of :func:`paper_policies` (budget-free ones once
 per trial) with :func:`baselines.evaluation.run_episode`, in parallel over processes, and
 writes ``results.json``, ``results.csv``, ``table1.md`` and the figures
-(:mod:`baselines.plots`) into ``out``. Trial ``t`` fits its seed model with detector seed
+(:mod:`baselines.plots`) into ``out``. A policy may also be a trained model (the path of
+its SB3 ``.zip``, see :mod:`baselines.agents`): its rows are named ``<algo>:<model>`` and
+join those of the paper's policies. Trial ``t`` fits its seed model with detector seed
 ``t`` (Nyström centres, Minibootstrap order: the paper's trials), resets its episodes with
 seed ``t`` and seeds its policies with ``t``, so a rerun gives the same numbers. Jobs run
 in trial order and each worker keeps one env (its feature banks are large).
@@ -18,7 +20,7 @@ import multiprocessing
 import os
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -77,6 +79,20 @@ def _set_threads(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
+def is_model(policy: str) -> bool:
+    """True when a benchmark policy names a trained model (an SB3 ``.zip``)."""
+    return policy.endswith(".zip")
+
+
+def policy_name(policy: str) -> str:
+    """The rows' name of a policy: its own, or ``<algo>:<model>`` for a trained model."""
+    if not is_model(policy):
+        return policy
+    meta = Path(policy).with_suffix(".json")
+    algo = json.loads(meta.read_text())["config"]["algo"] if meta.exists() else "sb3"
+    return f"{algo}:{Path(policy).stem}"
+
+
 def _episode(job: tuple) -> dict:
     """One (scenario, policy, budget, trial) episode in a worker (envs cached per worker)."""
     import gymnasium as gym
@@ -84,49 +100,65 @@ def _episode(job: tuple) -> dict:
     import wsl_gym
 
     scenario, name, budget, trial, settings = job
-    make, _ = paper_policies()[name]
-    policy = make(trial)
-    key = (str(scenario), trial)
+    key = (str(scenario), trial, repr(sorted(settings.items())))
     if key not in _ENVS:
         _ENVS.clear()  # one env at a time: the queue is ordered by trial
         _ENVS[key] = gym.make(wsl_gym.ENV_IDS[0], scenario=scenario,
                               **{"seed": trial, **settings})
+    if is_model(name):
+        from baselines.agents import load_agent
+
+        policy = load_agent(name, _ENVS[key])
+    else:
+        policy = paper_policies()[name][0](trial)
     # one env per worker (its feature banks are large), set per episode; only SS
     # policies read CIV, so the others run without it
     options = {"budget": budget, "pseudo_label": policy.pseudo_label or "positives",
                "cross_validate": policy.pseudo_label is not None}
     row = run_episode(policy, _ENVS[key], seed=trial, options=options)
-    row.update({"scenario": Path(scenario).name, "policy": name, "budget": budget,
-                "trial": trial})
+    row.update({"scenario": Path(scenario).name, "policy": policy_name(name), "budget": budget,
+                "trial": trial, "settings": settings})
     return row
 
 
 def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequence[int],
                   out: str | Path, jobs: int = 2, settings: dict | None = None,
                   policies: Sequence[str] | None = None, progress: bool = True) -> list[dict]:
-    """Run every policy (or those named in ``policies``) x budget x trial on each scenario;
-    write the results into ``out`` (the rows finished so far stay in
-    ``results.partial.json`` until the run ends). ``settings`` go to the env."""
+    """Run every policy (or those named in ``policies``: paper policies or model paths) x
+    budget x trial on each scenario; write the results into ``out``, beside the rows of
+    other scenarios and policies already there (the rows finished so far stay in
+    ``results.partial.json`` until the run ends, and a rerun with the same env
+    ``settings`` does not run them again). ``settings`` go to the env."""
     settings = dict(settings or {})
-    known = paper_policies()
+    known = {name: budgeted for name, (_, budgeted) in paper_policies().items()}
+    for name in policies or ():
+        if is_model(name):
+            if not Path(name).exists():
+                raise FileNotFoundError(f"no model at {name}")
+            known[name] = True
     unknown = sorted(set(policies or ()) - set(known))
     if unknown:
-        raise ValueError(f"unknown policies {unknown}; known: {sorted(known)}")
+        raise ValueError(f"unknown policies {unknown}; known: {sorted(known)} or the path "
+                         f"of a trained model (.zip)")
     queue = []
     for scenario in scenarios:
         for t in range(trials):
-            for name, (_, budgeted) in known.items():
+            for name, budgeted in known.items():
                 if policies is not None and name not in policies:
                     continue
                 for b in (budgets if budgeted else [0]):
                     queue.append((str(scenario), name, int(b), t, settings))
     start = time.perf_counter()
-    rows = _previous_rows(Path(out), {Path(s).name for s in scenarios})
+    order = {_job_key(job): k for k, job in enumerate(queue)}
     partial = Path(out) / "results.partial.json"
+    finished = _resumed_rows(partial, settings, set(order))
+    queue = [job for job in queue if _job_key(job) not in finished]
+    previous = _previous_rows(Path(out), {key[:2] for key in order})
+    fresh = list(finished.values())
 
     def done(row: dict) -> None:  # finished rows survive an interrupted run
-        rows.append(row)
-        atomic_write_json(partial, {"rows": rows})
+        fresh.append(row)
+        atomic_write_json(partial, {"rows": previous + fresh})
         bar.update()
 
     with progress_bar(len(queue), "benchmark", enabled=progress) as bar:
@@ -138,20 +170,42 @@ def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequenc
             threads = max(1, (os.cpu_count() or 1) // jobs)  # no oversubscription
             with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_set_threads,
                                      initargs=(threads,)) as pool:
-                for row in pool.map(_episode, queue):
-                    done(row)
+                for future in as_completed([pool.submit(_episode, job) for job in queue]):
+                    done(future.result())
+    fresh.sort(key=lambda row: order[_row_key(row)])
+    rows = previous + fresh
     write_results(rows, out, time.perf_counter() - start)
-    partial.unlink()
+    partial.unlink(missing_ok=True)
     return rows
 
 
-def _previous_rows(out: Path, replaced: set[str]) -> list[dict]:
-    """Rows of an earlier run in ``out`` for other scenarios (kept, so one table covers
-    both presets)."""
+def _job_key(job: tuple) -> tuple:
+    scenario, name, budget, trial, _ = job
+    return Path(scenario).name, policy_name(name), budget, trial
+
+
+def _row_key(row: dict) -> tuple:
+    return row["scenario"], row["policy"], row["budget"], row["trial"]
+
+
+def _resumed_rows(partial: Path, settings: dict, wanted: set[tuple]) -> dict[tuple, dict]:
+    """Rows an interrupted run with the same env settings left in ``partial`` for the jobs
+    of this one: they are not run again."""
+    if not partial.exists():
+        return {}
+    rows = json.loads(partial.read_text())["rows"]
+    return {_row_key(r): r for r in rows
+            if _row_key(r) in wanted and r.get("settings", {}) == settings}
+
+
+def _previous_rows(out: Path, replaced: set[tuple[str, str]]) -> list[dict]:
+    """Rows of an earlier run in ``out`` for other (scenario, policy) pairs (kept, so one
+    table covers both presets and the trained agents)."""
     path = out / "results.json"
     if not path.exists():
         return []
-    return [r for r in json.loads(path.read_text())["rows"] if r["scenario"] not in replaced]
+    return [r for r in json.loads(path.read_text())["rows"]
+            if (r["scenario"], r["policy"]) not in replaced]
 
 
 def write_results(rows: list[dict], out: str | Path, seconds: float) -> None:
@@ -170,8 +224,11 @@ def write_results(rows: list[dict], out: str | Path, seconds: float) -> None:
     atomic_write_bytes(out / "results.csv", buf.getvalue().encode())
     atomic_write_bytes(out / "table1.md", table1(rows).encode())
     for scenario in sorted({r["scenario"] for r in rows if r["budget"]}):
-        plot_al(rows, scenario, out / f"fig3_{scenario}.png")
-        plot_al_ss(rows, scenario, out / f"al_ss_{scenario}.png")
+        names = {r["policy"] for r in rows if r["scenario"] == scenario}
+        if names & set(AL_POLICIES) or any(":" in name for name in names):
+            plot_al(rows, scenario, out / f"fig3_{scenario}.png")
+        if any(name.endswith("+ss-positives") for name in names):
+            plot_al_ss(rows, scenario, out / f"al_ss_{scenario}.png")
 
 
 def _pm(values: list[float], scale: float = 100.0, unit: str = "") -> str:
@@ -208,4 +265,21 @@ def table1(rows: list[dict]) -> str:
                      f"{_pm(frames['ss-baseline'], 100, '%')} / "
                      f"{_pm(frames['ss-positives'], 100, '%')} | "
                      f"{_on_objects(rows, scenario)} |")
+    return "\n".join(lines) + "\n" + _agents_table(rows)
+
+
+def _agents_table(rows: list[dict]) -> str:
+    """Trained agents (rows named ``<algo>:<model>``): test mAP (×100) per budget, mean ±
+    std over trials; empty without such rows."""
+    learned = sorted({(r["scenario"], r["policy"]) for r in rows if ":" in r["policy"]})
+    if not learned:
+        return ""
+    budgets = sorted({r["budget"] for r in rows if ":" in r["policy"]})
+    lines = ["", "Trained agents, test mAP (×100) by budget:", "",
+             "| scenario | agent | " + " | ".join(f"budget {b}" for b in budgets) + " |",
+             "|---|---|" + "---|" * len(budgets)]
+    for scenario, policy in learned:
+        cells = [_pm([r["map_test"] for r in rows if r["scenario"] == scenario
+                      and r["policy"] == policy and r["budget"] == b]) for b in budgets]
+        lines.append(f"| {scenario} | {policy} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -19,6 +19,8 @@ COLOURS = {  # pool-based in blues, stream-based in reds / oranges, as in the pa
     "uniform-random": "#1f4e9c", "k-means": "#5fa2dd",
     "coin-flip": "#f2a541", "fixed-window": "#e4572e", "adaptive-window": "#a4161a",
 }
+LEARNED_COLOURS = ("#2a9d3f", "#7cc96b", "#155d27", "#a6d96a")
+"""Trained agents (rows named ``<algo>:<model>``) in greens, on Fig. 3."""
 
 
 def _curve(rows: list[dict], scenario: str, policy: str) -> tuple[np.ndarray, ...]:
@@ -33,12 +35,19 @@ def _curve(rows: list[dict], scenario: str, policy: str) -> tuple[np.ndarray, ..
     return np.array(budgets), np.array(means), np.array(stds)
 
 
-def _plot(rows: list[dict], scenario: str, path: str | Path, suffix: str, title: str) -> None:
+def _plot(rows: list[dict], scenario: str, path: str | Path, suffix: str, title: str,
+          learned: bool = False) -> None:
     fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
-    for name, colour in COLOURS.items():
-        b, m, s = _curve(rows, scenario, name + suffix)
+    curves = {name + suffix: colour for name, colour in COLOURS.items()}
+    if learned:
+        agents = sorted({r["policy"] for r in rows
+                         if r["scenario"] == scenario and ":" in r["policy"]})
+        curves.update({name: LEARNED_COLOURS[k % len(LEARNED_COLOURS)]
+                       for k, name in enumerate(agents)})
+    for name, colour in curves.items():
+        b, m, s = _curve(rows, scenario, name)
         if len(b):
-            ax.plot(b, m, marker="o", color=colour, label=name + suffix)
+            ax.plot(b, m, marker="o", color=colour, label=name)
             ax.fill_between(b, m - s, m + s, color=colour, alpha=0.15)
     sup = [r["map_test"] * 100 for r in rows
            if r["scenario"] == scenario and r["policy"] == "supervised"]
@@ -61,8 +70,9 @@ def _plot(rows: list[dict], scenario: str, path: str | Path, suffix: str, title:
 
 
 def plot_al(rows: list[dict], scenario: str, path: str | Path) -> None:
-    """Fig. 3 in kind: the five AL policies, test mAP vs budget, std bands."""
-    _plot(rows, scenario, path, "", "AL policies")
+    """Fig. 3 in kind: the five AL policies (and any trained agents), test mAP vs budget,
+    std bands."""
+    _plot(rows, scenario, path, "", "AL policies", learned=True)
 
 
 def plot_al_ss(rows: list[dict], scenario: str, path: str | Path) -> None:

@@ -37,3 +37,22 @@ def test_every_paper_policy_is_listed_and_unknown_ones_refused(tmp_path):
     assert sum(n.endswith("+ss-positives") for n in names) == 5
     with pytest.raises(ValueError, match="unknown policies"):
         run_benchmark(["x"], 1, [2], tmp_path, policies=["oracle"])
+
+
+def test_an_interrupted_run_resumes_without_rerunning_finished_rows(tiny_features, tmp_path):
+    root = tiny_features[0].root
+    first = run_benchmark([root], 1, [2], tmp_path, jobs=1, policies=["supervised"],
+                          progress=False)
+    marked = {**first[0], "map_test": -1.0}  # a row the rerun must keep, not recompute
+    (tmp_path / "results.partial.json").write_text(json.dumps({"rows": [marked]}))
+    rows = run_benchmark([root], 1, [2], tmp_path, jobs=1,
+                         policies=["supervised", "fixed-window"], progress=False)
+    assert [r["policy"] for r in rows] == ["supervised", "fixed-window"]
+    assert rows[0]["map_test"] == -1.0
+    assert not (tmp_path / "results.partial.json").exists()
+    # other settings: the partial rows are not reused
+    (tmp_path / "results.partial.json").write_text(json.dumps({"rows": [marked]}))
+    rows = run_benchmark([root], 1, [2], tmp_path, jobs=1, policies=["supervised"],
+                         settings={"retrain_every": 30}, progress=False)
+    (supervised,) = [r for r in rows if r["policy"] == "supervised"]
+    assert supervised["map_test"] == first[0]["map_test"]

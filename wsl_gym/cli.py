@@ -164,10 +164,7 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     from baselines.benchmark import run_benchmark, table1
     from wsl_gym.envs.assets import resolve_scenario
 
-    budgets = [int(b) for b in args.budgets.split(",") if b.strip()]
-    if not budgets or min(budgets) < 0:
-        raise ValueError(f"--budgets must be comma-separated integers >= 0 "
-                         f"(found {args.budgets!r})")
+    budgets = _budgets(args.budgets)
     scenario = resolve_scenario(args.scenario)
     start = time.perf_counter()
     policies = None if args.policies is None else [
@@ -179,6 +176,73 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
           f"fig3_{scenario.name}.png, al_ss_{scenario.name}.png) "
           f"[{time.perf_counter() - start:.0f} s]")
     return 0
+
+
+ALGO_HELP = "ppo, a2c, dqn or maskable_ppo (default; sb3-contrib, uses the action masks)"
+
+
+def _env_settings(args: argparse.Namespace) -> dict:
+    return {"window": args.window, "budget": args.budget, "pseudo_label": args.pseudo_label,
+            "cross_validate": not args.no_civ}
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    import json
+
+    from baselines.agents import TrainConfig, train
+
+    hyper = json.loads(args.hyperparameters) if args.hyperparameters else {}
+    config = TrainConfig(algo=args.algo, scenario=args.scenario, timesteps=args.timesteps,
+                         seed=args.seed, n_envs=args.n_envs, env=_env_settings(args),
+                         eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+                         hyperparameters=hyper)
+    record = train(config, args.out)
+    last = record["evaluations"][-1]["mean_return"] if record["evaluations"] else float("nan")
+    print(f"{args.algo}: {record['env_steps']} env steps in {record['train_seconds']:.0f} s; "
+          f"last validation return {last:.2f}; model {args.out.with_suffix('.zip')}, "
+          f"config {args.out.with_suffix('.json')}")
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from baselines.benchmark import policy_name, run_benchmark, table1
+    from wsl_gym.envs.assets import resolve_scenario
+
+    budgets = _budgets(args.budgets)
+    rows = run_benchmark([resolve_scenario(args.scenario)], args.trials, budgets, args.out,
+                         jobs=args.jobs, policies=[str(args.policy)])
+    print(table1(rows))
+    name = policy_name(str(args.policy))
+    print(f"{sum(r['policy'] == name for r in rows)} rows of {name} added to "
+          f"{args.out / 'results.json'}")
+    return 0
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from baselines.sweep import sweep
+
+    results = sweep(args.algo, args.scenario, args.timesteps, args.samples, args.out,
+                    seeds=args.seeds, env=_env_settings(args), address=args.address)
+    for r in results:
+        print(f"{r['trial']}: {r['hyperparameters']} -> validation return "
+              f"{r['validation_return']:.2f}")
+    return 0
+
+
+def _budgets(text: str) -> list[int]:
+    budgets = [int(b) for b in text.split(",") if b.strip()]
+    if not budgets or min(budgets) < 0:
+        raise ValueError(f"--budgets must be comma-separated integers >= 0 (found {text!r})")
+    return budgets
+
+
+def _add_env_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--window", type=int, default=300, help="frames per training episode")
+    p.add_argument("--budget", type=int, default=10, help="queries per training episode")
+    p.add_argument("--pseudo-label", default="positives", choices=["positives", "all"],
+                   help="what the pseudo-label action adds (default positives)")
+    p.add_argument("--no-civ", action="store_true",
+                   help="no CIV in the observation (faster; for query-only agents)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -280,6 +344,58 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policies", default=None,
                    help="comma-separated policy names (default: all of them)")
     p.set_defaults(func=_cmd_benchmark)
+
+    p = sub.add_parser(
+        "train",
+        help="train an SB3 selection policy on a scenario's training streams",
+        description="Train PPO, A2C, DQN or MaskablePPO on windows of the first two thirds "
+        "of the scenario's stream, evaluating on windows of the last third; write "
+        "OUT.zip (the model), OUT.json (the run) and OUT_checkpoints/.",
+    )
+    p.add_argument("--algo", default="maskable_ppo", help=ALGO_HELP)
+    p.add_argument("--scenario", default="large-shift", help="preset name or scenario dir")
+    p.add_argument("--timesteps", type=int, default=20_000, help="env steps in all")
+    p.add_argument("--seed", type=int, default=0, help="agent and env seed")
+    p.add_argument("--out", type=Path, required=True, help="model path without .zip")
+    p.add_argument("--n-envs", type=int, default=jobs_default, help="parallel envs")
+    p.add_argument("--eval-every", type=int, default=5_000, help="env steps between evaluations")
+    p.add_argument("--eval-episodes", type=int, default=2, help="validation episodes")
+    p.add_argument("--hyperparameters", default=None,
+                   help='JSON of algorithm keyword arguments, e.g. \'{"n_steps": 256}\'')
+    _add_env_arguments(p)
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser(
+        "evaluate",
+        help="evaluate a trained model like the paper's policies, add it to the benchmark",
+        description="Run a trained model (.zip) through the benchmark's evaluation loop on "
+        "whole streams of a scenario (held-out when it was trained elsewhere) for each "
+        "budget and trial; add its rows to --out's results and redraw Table I and Fig. 3.",
+    )
+    p.add_argument("--policy", type=Path, required=True, help="the model's .zip")
+    p.add_argument("--scenario", default="large-shift", help="preset name or scenario dir")
+    p.add_argument("--trials", type=int, default=5, help="trials (detector and episode seeds)")
+    p.add_argument("--budgets", default="10,40", help="comma-separated budgets")
+    p.add_argument("--out", type=Path, default=Path("results"), help="benchmark folder")
+    p.add_argument("--jobs", type=int, default=jobs_default, help="worker processes")
+    p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser(
+        "sweep",
+        help="hyper-parameter sweep of a training run on Ray Tune (extra [distributed])",
+        description="Sample SAMPLES hyper-parameter sets (learning rate, entropy bonus, "
+        "discount) x SEEDS and train each as one Ray Tune trial (a process); rank them by "
+        "validation return. Local by default; --address joins an existing Ray cluster.",
+    )
+    p.add_argument("--algo", default="maskable_ppo", help=ALGO_HELP)
+    p.add_argument("--scenario", default="large-shift", help="preset name or scenario dir")
+    p.add_argument("--timesteps", type=int, default=20_000, help="env steps per trial")
+    p.add_argument("--samples", type=int, default=4, help="hyper-parameter sets")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds")
+    p.add_argument("--out", type=Path, default=Path("models/sweep"), help="output folder")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: local)")
+    _add_env_arguments(p)
+    p.set_defaults(func=_cmd_sweep)
 
     p = sub.add_parser(
         "demo",

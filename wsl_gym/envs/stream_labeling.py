@@ -41,7 +41,9 @@ class StreamLabelingConfig:
     positives-only), ``"all"`` also the frame's background RoIs as negatives (SS baseline).
     ``retrain_every``: frames between retrains (and one at the end of the episode).
     ``window``: frames per episode (``None``: the whole stream; else a window whose start
-    ``reset`` draws). ``score_threshold``: a detection counts (pseudo-labels, CIV, the
+    ``reset`` draws). ``stream_range``: ``(start, stop)``, the part of the stream episodes
+    come from (``None``: all of it), so one stream gives training and validation streams
+    that never overlap. ``score_threshold``: a detection counts (pseudo-labels, CIV, the
     AL-candidate flag) at this score (0, the classifiers' decision boundary; the paper's 0.5
     assumes better-fitted scores, see
     :data:`~wsl_gym.detector.online.DETECTION_THRESHOLD`). ``seed``: the seed model's
@@ -58,6 +60,7 @@ class StreamLabelingConfig:
     pseudo_label: Literal["positives", "all"] = "positives"
     retrain_every: int = 50
     window: int | None = None
+    stream_range: tuple[int, int] | None = None
     score_threshold: float = DETECTION_THRESHOLD
     seed: int = 0
     cross_validate: bool = True
@@ -74,6 +77,10 @@ class StreamLabelingConfig:
                              f"(found {self.pseudo_label!r})")
         if self.window is not None and self.window < 1:
             raise ValueError(f"window must be >= 1 or None (found {self.window})")
+        if self.stream_range is not None and not (
+                len(self.stream_range) == 2 and 0 <= self.stream_range[0] < self.stream_range[1]):
+            raise ValueError(f"stream_range must be (start, stop) with 0 <= start < stop "
+                             f"(found {self.stream_range})")
 
 
 @dataclass(frozen=True)
@@ -192,6 +199,10 @@ class StreamLabelingEnv(gym.Env):
         self._test = self.seed_detector.bank(feats["test"], self.scenario.test)
         self._image_features = np.asarray(feats["stream"].image_features, dtype=np.float32)
         self._seed_map_val = self.seed_detector.evaluate(self._val).map
+        self._range = self.config.stream_range or (0, len(self._stream))
+        if self._range[1] > len(self._stream):
+            raise ValueError(f"stream_range {self._range} goes past the stream's "
+                             f"{len(self._stream)} frames")
         self._civ = None
         self.detector = None
         self._episode = self.config
@@ -213,16 +224,17 @@ class StreamLabelingEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None
               ) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
-        n = len(self._stream)
+        lo, hi = self._range
+        n = hi - lo
         length = n if self.config.window is None else min(self.config.window, n)
         options = options or {}
         if "start" in options:
             start = int(options["start"])
-            if not 0 <= start <= n - length:
-                raise ValueError(f"options['start'] must be in [0, {n - length}] "
+            if not lo <= start <= hi - length:
+                raise ValueError(f"options['start'] must be in [{lo}, {hi - length}] "
                                  f"(found {start})")
         else:
-            start = int(self.np_random.integers(0, n - length + 1))
+            start = lo + int(self.np_random.integers(0, n - length + 1))
         unknown = sorted(set(options) - {"start", *EPISODE_SETTINGS})
         if unknown:
             raise ValueError(f"unknown reset options {unknown}; known: "

@@ -1,0 +1,208 @@
+"""Learned selection policies: SB3 / sb3-contrib agents trained on stream windows.
+
+``train(TrainConfig(...), out)`` fits PPO, A2C, DQN or MaskablePPO on *training* streams
+(windows of the first ``train_share`` of a scenario's stream), evaluates it periodically
+on *validation* streams (windows of the rest, never trained on), keeps checkpoints and
+writes ``<out>.zip`` (the SB3 model) and ``<out>.json`` (the run's config, training time,
+env steps and evaluations). ``load_agent(path, env)`` gives the model back behind the
+baseline policies' interface (:class:`~baselines.evaluation.SB3Agent`), so one evaluation
+loop runs both; it refuses a model whose observation or action space differs from the
+env's.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+
+import wsl_gym
+from baselines.evaluation import SB3Agent
+from wsl_gym._io import atomic_write_json
+from wsl_gym._progress import progress_bar
+
+__all__ = ["ALGORITHMS", "TrainConfig", "algorithm", "load_agent", "make_vec_env", "train"]
+
+ALGORITHMS = ("ppo", "a2c", "dqn", "maskable_ppo")
+"""Names ``--algo`` takes: SB3's PPO, A2C, DQN and sb3-contrib's MaskablePPO."""
+
+
+def algorithm(name: str) -> type:
+    """The SB3 class of an algorithm name of :data:`ALGORITHMS`."""
+    if name == "maskable_ppo":
+        from sb3_contrib import MaskablePPO
+
+        return MaskablePPO
+    import stable_baselines3
+
+    if name not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(ALGORITHMS)}")
+    return getattr(stable_baselines3, name.upper())
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run. ``scenario``: preset or directory. ``timesteps``: env steps in all.
+    ``seed``: the agent's and the training envs' (detector seed 0, the benchmark's first
+    trial, unless ``env`` says otherwise). ``n_envs``: parallel envs (``SubprocVecEnv``
+    when > 1). ``train_share``: the first part of the stream that training windows come
+    from; validation windows come from the rest. ``env``: settings of the env
+    (:class:`~wsl_gym.envs.StreamLabelingConfig`; by default 300-frame windows, budget
+    10). ``eval_every`` / ``eval_episodes``: periodic evaluation on validation windows
+    (env steps between evaluations, counted over all envs); ``checkpoint_every`` likewise.
+    ``hyperparameters``: keyword arguments of the algorithm (SB3's defaults otherwise)."""
+
+    algo: str = "maskable_ppo"
+    scenario: str = "large-shift"
+    timesteps: int = 20_000
+    seed: int = 0
+    n_envs: int = 2
+    train_share: float = 2 / 3
+    env: dict = field(default_factory=lambda: {"window": 300, "budget": 10})
+    eval_every: int = 5_000
+    eval_episodes: int = 2
+    checkpoint_every: int = 10_000
+    hyperparameters: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        algorithm(self.algo)
+        if self.timesteps < 1 or self.n_envs < 1:
+            raise ValueError(f"timesteps and n_envs must be >= 1 (found {self.timesteps}, "
+                             f"{self.n_envs})")
+        if not 0 < self.train_share < 1:
+            raise ValueError(f"train_share must be in (0, 1) (found {self.train_share})")
+
+    @classmethod
+    def from_dict(cls, data: dict) -> TrainConfig:
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in names})
+
+
+def _make_env(scenario: str, settings: dict, seed: int):
+    def init() -> gym.Env:
+        env = Monitor(gym.make(wsl_gym.ENV_IDS[0], scenario=scenario, **settings))
+        env.reset(seed=seed)
+        return env
+
+    return init
+
+
+def stream_split(scenario: str, train_share: float) -> tuple[tuple[int, int], tuple[int, int]]:
+    """(training, validation) frame ranges of a scenario's stream."""
+    from wsl_gym.data import load_scenario
+    from wsl_gym.envs.assets import resolve_scenario
+
+    n = len(load_scenario(resolve_scenario(scenario)).stream)
+    cut = int(round(n * train_share))
+    if not 0 < cut < n:
+        raise ValueError(f"train_share {train_share} leaves no training or validation frames "
+                         f"in a {n}-frame stream")
+    return (0, cut), (cut, n)
+
+
+def make_vec_env(scenario: str, settings: dict, n_envs: int, seed: int) -> VecEnv:
+    """``n_envs`` monitored envs (``SubprocVecEnv`` when > 1), env ``k`` seeded ``seed + k``."""
+    fns = [_make_env(scenario, settings, seed + k) for k in range(n_envs)]
+    if n_envs == 1:
+        return DummyVecEnv(fns)
+    return SubprocVecEnv(fns, start_method="forkserver")
+
+
+class _ProgressBar(BaseCallback):
+    """A tqdm bar over the run's env steps (quiet off-terminal and under CI)."""
+
+    def __init__(self, total: int) -> None:
+        super().__init__()
+        self.total = total
+
+    def _on_training_start(self) -> None:
+        self.bar = progress_bar(self.total, "train")
+        self.bar.unit = "step"
+
+    def _on_step(self) -> bool:
+        self.bar.update(self.training_env.num_envs)
+        return True
+
+    def _on_training_end(self) -> None:
+        self.bar.close()
+
+
+def train(config: TrainConfig, out: str | Path, progress: bool = True) -> dict:
+    """Train ``config`` and write ``<out>.zip``, ``<out>.json`` and ``<out>_checkpoints/``
+    (checkpoints and SB3's ``evaluations.npz``); returns the JSON's content."""
+    out = Path(out).with_suffix("")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    train_range, val_range = stream_split(config.scenario, config.train_share)
+    settings = {"seed": 0, **config.env}
+    envs = make_vec_env(config.scenario, {**settings, "stream_range": train_range},
+                        config.n_envs, config.seed)
+    eval_env = make_vec_env(config.scenario, {**settings, "stream_range": val_range}, 1,
+                            10_000 + config.seed)
+    cls = algorithm(config.algo)
+    if config.algo == "maskable_ppo":
+        from sb3_contrib.common.maskable.callbacks import MaskableEvalCallback as Eval
+    else:
+        Eval = EvalCallback
+    every = max(1, config.eval_every // config.n_envs)
+    evaluation = Eval(eval_env, n_eval_episodes=config.eval_episodes, eval_freq=every,
+                      log_path=str(out) + "_checkpoints", deterministic=True, verbose=0)
+    callbacks = [evaluation, CheckpointCallback(max(1, config.checkpoint_every // config.n_envs),
+                                                str(out) + "_checkpoints", out.name)]
+    if progress:
+        callbacks.append(_ProgressBar(config.timesteps))
+    model = cls("MlpPolicy", envs, seed=config.seed, verbose=0, device="cpu",
+                **config.hyperparameters)
+    start = time.perf_counter()
+    try:
+        model.learn(config.timesteps, callback=callbacks)
+    finally:
+        envs.close()
+        eval_env.close()
+    seconds = time.perf_counter() - start
+    model.save(str(out) + ".zip")
+    record = {
+        "config": asdict(config), "train_range": list(train_range),
+        "validation_range": list(val_range), "train_seconds": seconds,
+        "env_steps": int(model.num_timesteps),
+        "observation_shape": list(envs.observation_space.shape),
+        "evaluations": [{"timesteps": int(t), "mean_return": float(np.mean(r))}
+                        for t, r in zip(evaluation.evaluations_timesteps,
+                                        evaluation.evaluations_results, strict=True)],
+    }
+    atomic_write_json(out.with_suffix(".json"), record)
+    return record
+
+
+def load_agent(path: str | Path, env: gym.Env | None = None) -> SB3Agent:
+    """The model saved at ``path`` (``.zip``; its ``.json`` says the algorithm) as a policy.
+    With ``env``, a model trained on other observation or action spaces is refused."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no model at {path}")
+    meta_path = path.with_suffix(".json")
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    algo = meta.get("config", {}).get("algo")
+    if algo is None:
+        raise ValueError(f"{meta_path} is missing or has no config.algo: cannot tell which "
+                         f"algorithm saved {path}")
+    model = algorithm(algo).load(path, device="cpu")
+    if env is not None:
+        for what in ("observation_space", "action_space"):
+            theirs, ours = getattr(model, what), getattr(env, what)
+            if theirs.shape != ours.shape or type(theirs) is not type(ours) or (
+                    isinstance(ours, gym.spaces.Discrete) and theirs.n != ours.n):
+                raise ValueError(f"model {path} was trained on the {what} {theirs}, this env "
+                                 f"has {ours}: it cannot act here")
+    agent = SB3Agent(model, name=path.stem)
+    settings = meta["config"].get("env", {})
+    # the benchmark gives the agent the CIV observation it was trained with
+    agent.pseudo_label = (settings.get("pseudo_label", "positives")
+                          if settings.get("cross_validate", True) else None)
+    return agent

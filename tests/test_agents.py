@@ -1,0 +1,112 @@
+"""Learned agents: train + evaluate round-trip, determinism, refused models, Ray sweep."""
+
+from __future__ import annotations
+
+import json
+
+import gymnasium as gym
+import pytest
+from stable_baselines3 import PPO
+
+import wsl_gym
+from baselines.agents import TrainConfig, load_agent, stream_split, train
+from baselines.benchmark import run_benchmark
+from wsl_gym.cli import main
+
+TINY_ENV = ["--window", "20", "--budget", "3", "--no-civ"]  # CIV is tested elsewhere
+HYPER = {"n_steps": 64, "batch_size": 32, "n_epochs": 2}
+
+
+@pytest.fixture(scope="module")
+def root(tiny_features):
+    return tiny_features[0].root
+
+
+@pytest.fixture(scope="module")
+def model(root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("models") / "mppo"
+    code = main(["train", "--algo", "maskable_ppo", "--scenario", str(root), "--timesteps",
+                 "192", "--n-envs", "1", "--eval-every", "128", "--eval-episodes", "1",
+                 "--out", str(out), "--hyperparameters", json.dumps(HYPER), *TINY_ENV])
+    assert code == 0
+    return out.with_suffix(".zip")
+
+
+def test_train_writes_a_loadable_model_and_its_run(model, root):
+    record = json.loads(model.with_suffix(".json").read_text())
+    assert record["config"]["algo"] == "maskable_ppo"
+    assert record["env_steps"] >= 192
+    assert record["train_range"] == [0, 40] and record["validation_range"] == [40, 60]
+    assert record["evaluations"], "the periodic evaluation never ran"
+    env = gym.make(wsl_gym.ENV_IDS[0], scenario=root, window=20, budget=3)
+    agent = load_agent(model, env)
+    obs, info = env.reset(seed=0)
+    agent.reset(env)
+    assert agent.predict(obs, info) in (0, 1, 2)
+
+
+def test_evaluation_is_deterministic_by_seed_and_joins_the_tables(model, root, tmp_path):
+    runs = [run_benchmark([root], 2, [2], tmp_path / name, jobs=1, policies=[str(model)],
+                          progress=False) for name in ("a", "b")]
+    assert [r["policy"] for r in runs[0]] == ["maskable_ppo:mppo"] * 2
+    for ra, rb in zip(*runs, strict=True):
+        for key in ("map_test", "queries_used", "queried_frames", "pseudo_labeled"):
+            assert ra[key] == rb[key]
+    assert all(r["queries_used"] <= 2 for r in runs[0])
+    table = (tmp_path / "a" / "table1.md").read_text()
+    assert "| tiny | maskable_ppo:mppo |" in table
+    # a paper policy run later into the same folder keeps the agent's rows
+    run_benchmark([root], 1, [2], tmp_path / "a", jobs=1, policies=["fixed-window"],
+                  progress=False)
+    rows = json.loads((tmp_path / "a" / "results.json").read_text())["rows"]
+    assert {r["policy"] for r in rows} == {"maskable_ppo:mppo", "fixed-window"}
+
+
+def test_cli_evaluate_adds_rows(model, root, tmp_path, capsys):
+    assert main(["evaluate", "--policy", str(model), "--scenario", str(root), "--trials", "1",
+                 "--budgets", "1", "--out", str(tmp_path), "--jobs", "1"]) == 0
+    assert "1 rows of maskable_ppo:mppo" in capsys.readouterr().out
+
+
+def test_a_model_for_another_observation_size_is_refused(root, tmp_path):
+    path = tmp_path / "cartpole.zip"
+    PPO("MlpPolicy", "CartPole-v1", device="cpu").save(path)
+    path.with_suffix(".json").write_text(json.dumps({"config": {"algo": "ppo"}}))
+    env = gym.make(wsl_gym.ENV_IDS[0], scenario=root, window=20)
+    with pytest.raises(ValueError, match="observation_space"):
+        load_agent(path, env)
+    with pytest.raises(FileNotFoundError, match="no model"):
+        load_agent(tmp_path / "missing.zip", env)
+
+
+def test_bad_training_settings_are_refused(root):
+    with pytest.raises(ValueError, match="unknown algorithm"):
+        TrainConfig(algo="sac")
+    with pytest.raises(ValueError, match="train_share"):
+        TrainConfig(train_share=1.0)
+    assert stream_split(str(root), 0.5) == ((0, 30), (30, 60))
+
+
+@pytest.mark.parametrize("algo", ["ppo", "a2c", "dqn"])
+def test_every_algorithm_trains(algo, root, tmp_path):
+    hyper = {"ppo": HYPER, "a2c": {"n_steps": 8}, "dqn": {"learning_starts": 16}}[algo]
+    config = TrainConfig(algo=algo, scenario=str(root), timesteps=64, n_envs=1,
+                         env={"window": 20, "budget": 3, "cross_validate": False},
+                         eval_every=64, eval_episodes=1, hyperparameters=hyper)
+    record = train(config, tmp_path / algo, progress=False)
+    assert record["env_steps"] >= 64
+    assert (tmp_path / f"{algo}.zip").exists()
+
+
+def test_two_trial_sweep_runs_locally(root, tmp_path):
+    pytest.importorskip("ray")
+    from baselines.sweep import sweep
+
+    results = sweep("ppo", root, timesteps=64, samples=2, out=tmp_path,
+                    env={"window": 20, "budget": 3, "cross_validate": False},
+                    hyperparameters={"n_steps": 32, "batch_size": 32, "n_epochs": 1})
+    assert len(results) == 2
+    assert results[0]["validation_return"] >= results[1]["validation_return"]
+    for r in results:
+        assert {"learning_rate", "gamma", "ent_coef"} <= set(r["hyperparameters"])
+        assert (tmp_path / r["model"]).exists()
