@@ -104,6 +104,21 @@ def test_reset_options_set_this_episode_only(root):
         env.reset(seed=0, options={"windw": 3})
 
 
+def test_stream_range_keeps_every_window_inside_it(root):
+    env = make(root, window=10, stream_range=(40, 60), cross_validate=False)
+    for seed in range(8):
+        _, info = env.reset(seed=seed)
+        frames = env.unwrapped._frames
+        assert frames[0] >= 40 and frames[-1] < 60 and len(frames) == 10
+        assert info["frame_index"] == frames[0]
+    with pytest.raises(ValueError, match=r"options\['start'\] must be in \[40, 50\]"):
+        env.reset(seed=0, options={"start": 30})
+    with pytest.raises(ValueError, match="stream_range"):
+        make(root, stream_range=(20, 10))
+    with pytest.raises(ValueError, match="goes past"):
+        make(root, stream_range=(0, 61))
+
+
 def test_bad_actions_raise(root):
     env = make(root)
     env.reset(seed=0)
