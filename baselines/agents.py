@@ -13,6 +13,7 @@ env's.
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -57,7 +58,8 @@ class TrainConfig:
     (:class:`~wsl_gym.envs.StreamLabelingConfig`; by default 300-frame windows, budget
     10). ``eval_every`` / ``eval_episodes``: periodic evaluation on validation windows
     (env steps between evaluations, counted over all envs); ``checkpoint_every`` likewise.
-    ``hyperparameters``: keyword arguments of the algorithm (SB3's defaults otherwise)."""
+    ``hyperparameters``: keyword arguments of the algorithm (SB3's defaults otherwise).
+    ``threads``: torch threads per env (default: cores / ``n_envs``)."""
 
     algo: str = "maskable_ppo"
     scenario: str = "large-shift"
@@ -70,6 +72,7 @@ class TrainConfig:
     eval_episodes: int = 2
     checkpoint_every: int = 10_000
     hyperparameters: dict = field(default_factory=dict)
+    threads: int | None = None
 
     def __post_init__(self) -> None:
         algorithm(self.algo)
@@ -85,8 +88,11 @@ class TrainConfig:
         return cls(**{k: v for k, v in data.items() if k in names})
 
 
-def _make_env(scenario: str, settings: dict, seed: int):
+def _make_env(scenario: str, settings: dict, seed: int, threads: int):
     def init() -> gym.Env:
+        import torch
+
+        torch.set_num_threads(threads)  # envs x threads <= cores: no oversubscription
         env = Monitor(gym.make(wsl_gym.ENV_IDS[0], scenario=scenario, **settings))
         env.reset(seed=seed)
         return env
@@ -107,9 +113,12 @@ def stream_split(scenario: str, train_share: float) -> tuple[tuple[int, int], tu
     return (0, cut), (cut, n)
 
 
-def make_vec_env(scenario: str, settings: dict, n_envs: int, seed: int) -> VecEnv:
-    """``n_envs`` monitored envs (``SubprocVecEnv`` when > 1), env ``k`` seeded ``seed + k``."""
-    fns = [_make_env(scenario, settings, seed + k) for k in range(n_envs)]
+def make_vec_env(scenario: str, settings: dict, n_envs: int, seed: int,
+                 threads: int | None = None) -> VecEnv:
+    """``n_envs`` monitored envs (``SubprocVecEnv`` when > 1), env ``k`` seeded ``seed + k``,
+    each with ``threads`` torch threads (default: cores / ``n_envs``)."""
+    threads = threads or max(1, (os.cpu_count() or 1) // n_envs)
+    fns = [_make_env(scenario, settings, seed + k, threads) for k in range(n_envs)]
     if n_envs == 1:
         return DummyVecEnv(fns)
     return SubprocVecEnv(fns, start_method="forkserver")
@@ -142,9 +151,9 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True) -> dict:
     train_range, val_range = stream_split(config.scenario, config.train_share)
     settings = {"seed": 0, **config.env}
     envs = make_vec_env(config.scenario, {**settings, "stream_range": train_range},
-                        config.n_envs, config.seed)
+                        config.n_envs, config.seed, config.threads)
     eval_env = make_vec_env(config.scenario, {**settings, "stream_range": val_range}, 1,
-                            10_000 + config.seed)
+                            10_000 + config.seed, config.threads)
     cls = algorithm(config.algo)
     if config.algo == "maskable_ppo":
         from sb3_contrib.common.maskable.callbacks import MaskableEvalCallback as Eval

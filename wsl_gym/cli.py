@@ -195,7 +195,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     config = TrainConfig(algo=args.algo, scenario=args.scenario, timesteps=args.timesteps,
                          seed=args.seed, n_envs=args.n_envs, env=_env_settings(args),
                          eval_every=args.eval_every, eval_episodes=args.eval_episodes,
-                         hyperparameters=hyper)
+                         hyperparameters=hyper, threads=args.threads)
     record = train(config, args.out)
     last = record["evaluations"][-1]["mean_return"] if record["evaluations"] else float("nan")
     print(f"{args.algo}: {record['env_steps']} env steps in {record['train_seconds']:.0f} s; "
@@ -362,6 +362,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-episodes", type=int, default=2, help="validation episodes")
     p.add_argument("--hyperparameters", default=None,
                    help='JSON of algorithm keyword arguments, e.g. \'{"n_steps": 256}\'')
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads per env (default: cores / n-envs)")
     _add_env_arguments(p)
     p.set_defaults(func=_cmd_train)
 

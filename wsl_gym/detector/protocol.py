@@ -60,10 +60,13 @@ class StreamReport:
 
 
 def stream_report(detector: OnlineDetector, bank: FrameBank,
-                  threshold: float = DETECTION_THRESHOLD) -> StreamReport:
-    """Count detections >= ``threshold`` and missed objects over every frame of ``bank``."""
+                  threshold: float = DETECTION_THRESHOLD, step: int = 1) -> StreamReport:
+    """Count detections >= ``threshold`` and missed objects over every ``step``-th frame of
+    ``bank``."""
     frames = correct = false = objects = found = 0
-    for i, frame in enumerate(bank.frames):
+    indices = range(0, len(bank), step)
+    for i in indices:
+        frame = bank.frames[i]
         d = detector.predict(bank, i)
         sel = d.scores >= threshold
         frames += bool(sel.any())
@@ -76,5 +79,5 @@ def stream_report(detector: OnlineDetector, bank: FrameBank,
         counted = ~frame.difficult
         objects += int(counted.sum())
         found += int((match.any(0) & counted).sum())
-    return StreamReport(threshold, frames / max(len(bank), 1), correct, false, objects,
+    return StreamReport(threshold, frames / max(len(indices), 1), correct, false, objects,
                         objects - found)
