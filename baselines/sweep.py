@@ -48,7 +48,7 @@ def sweep(algo: str, scenario: str | Path, timesteps: int, samples: int, out: st
         params = dict(params)
         seed = params.pop("seed")
         config = TrainConfig(algo=algo, scenario=root, timesteps=timesteps, seed=seed,
-                             n_envs=1, env=env, eval_every=timesteps,
+                             n_envs=1, threads=1, env=env, eval_every=timesteps,
                              hyperparameters={**fixed, **params})
         name = f"{tune.get_context().get_trial_id()}"
         record = train(config, out / name, progress=False)
