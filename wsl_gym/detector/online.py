@@ -267,7 +267,8 @@ class OnlineDetector:
         beta = torch.cholesky_solve(self._rhs / n, L)
         alpha = torch.linalg.solve_triangular(self.basis_.T, beta, upper=True)
         self.alpha_ = alpha.numpy()
-        self._alpha32 = self.alpha_.astype(np.float32)
+        # C order: numpy's matmul takes its slow, non-BLAS loop on a transposed operand
+        self._alpha32 = np.ascontiguousarray(self.alpha_, dtype=np.float32)
 
     def _max_score(self, K: np.ndarray) -> np.ndarray:
         return (K @ self._alpha32).max(1, initial=-np.inf) if len(K) else np.zeros(0)
@@ -430,7 +431,8 @@ class OnlineDetector:
         """VOC mAP at IoU 0.5 of this detector on every frame of ``bank`` (scored in one
         product over the whole split)."""
         self._check_bank(bank)
-        S = bank.precompute().kernel_rows_all() @ self._alpha32
+        K = bank.precompute().kernel_rows_all()
+        S = (K.reshape(-1, K.shape[2]) @ self._alpha32).reshape(*K.shape[:2], -1)
         counts = bank.features.num_proposals
         frames = range(len(bank))
         dets = [d.as_dict() for d in self._detect_many(
