@@ -57,25 +57,42 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     root = out / "scenarios" / args.preset
     start = time.perf_counter()
     make_scenario(args.preset, root, seed=args.seed, n_jobs=args.jobs)
-    print(f"[1/4] scenario {args.preset!r} ready in {root} ({time.perf_counter() - start:.1f} s)")
+    print(f"[1/5] scenario {args.preset!r} ready in {root} ({time.perf_counter() - start:.1f} s)")
     scenario = load_scenario(root)
     print(format_stats(scenario, split_stats(scenario)))
     sheet = out / f"sheet_{args.preset}.png"
     atomic_write_png(sheet, contact_sheet(scenario))
-    print(f"[2/4] contact sheet written to {sheet}")
+    print(f"[2/5] contact sheet written to {sheet}")
     start = time.perf_counter()
     prepare_features(scenario)
     feats = load_features(scenario)
     dim = feats["labeled"].roi_features.shape[-1]
-    print(f"[3/4] features ready in {root / 'features'} ({time.perf_counter() - start:.1f} s; "
+    print(f"[3/5] features ready in {root / 'features'} ({time.perf_counter() - start:.1f} s; "
           f"{feats['labeled'].roi_features.shape[1]} proposals x {dim} dims per image)")
     start = time.perf_counter()
     figures = seed_figures(root, seeds=[0])
     atomic_write_json(out / f"seed_{args.preset}.json", figures)
-    print(f"[4/4] seed and oracle detectors ({time.perf_counter() - start:.1f} s; figures in "
+    print(f"[4/5] seed and oracle detectors ({time.perf_counter() - start:.1f} s; figures in "
           f"{out / f'seed_{args.preset}.json'})")
     print(format_seed_figures(figures))
+    from baselines.benchmark import run_benchmark, table1
+
+    start = time.perf_counter()
+    print(f"[5/5] short benchmark: 1 trial, budgets {DEMO_BUDGETS}, {DEMO_WINDOW}-frame "
+          f"stream window, {len(DEMO_POLICIES)} policies (the full one: wsl-gym benchmark)")
+    rows = run_benchmark([root], 1, DEMO_BUDGETS, out / "benchmark", jobs=args.jobs,
+                         settings={"window": DEMO_WINDOW}, policies=DEMO_POLICIES)
+    print(table1(rows))
+    print(f"{len(rows)} episodes in {time.perf_counter() - start:.0f} s; results, table1.md "
+          f"and fig3_{args.preset}.png in {out / 'benchmark'}")
     return 0
+
+
+DEMO_BUDGETS = [5, 10, 20]
+DEMO_WINDOW = 300
+DEMO_POLICIES = ["supervised", "ss-baseline", "ss-positives", "uniform-random", "k-means",
+                 "coin-flip", "fixed-window", "adaptive-window"]
+"""The demo's short benchmark: Table I's policies and the five AL ones on one window."""
 
 
 def _cmd_train_rpn(args: argparse.Namespace) -> int:
@@ -169,8 +186,9 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     policies = None if args.policies is None else [
         name.strip() for name in args.policies.split(",") if name.strip()]
+    settings = {} if args.window is None else {"window": args.window}
     rows = run_benchmark([scenario], args.trials, budgets, args.out, jobs=args.jobs,
-                         policies=policies)
+                         settings=settings, policies=policies)
     print(table1(rows))
     print(f"{len(rows)} rows in {args.out} (results.json, results.csv, table1.md, "
           f"fig3_{scenario.name}.png, al_ss_{scenario.name}.png) "
@@ -343,6 +361,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=jobs_default, help="worker processes")
     p.add_argument("--policies", default=None,
                    help="comma-separated policy names (default: all of them)")
+    p.add_argument("--window", type=int, default=None,
+                   help="frames per episode (default: the whole stream)")
     p.set_defaults(func=_cmd_benchmark)
 
     p = sub.add_parser(
@@ -403,8 +423,9 @@ def build_parser() -> argparse.ArgumentParser:
         "demo",
         help="the main job on the built-in synthetic scenario",
         description="Make the default scenario (cached), draw its contact "
-        "sheet, print its statistics, prepare its feature cache, fit the seed detector "
-        "and print its seed and oracle test mAP.",
+        "sheet, print its statistics, prepare its feature cache, fit the seed detector, "
+        "print its seed and oracle test mAP, and run a short benchmark (1 trial, budgets "
+        "5/10/20, a 300-frame window) that prints Table I.",
     )
     p.add_argument("--preset", default="large-shift", help="scenario preset (default large-shift)")
     p.add_argument("--seed", type=int, default=0, help="rendering seed")
