@@ -194,6 +194,7 @@ def _resumed_rows(partial: Path, settings: dict, wanted: set[tuple]) -> dict[tup
     if not partial.exists():
         return {}
     rows = json.loads(partial.read_text())["rows"]
+    settings = json.loads(json.dumps(settings))  # as the rows hold them (tuples are lists)
     return {_row_key(r): r for r in rows
             if _row_key(r) in wanted and r.get("settings", {}) == settings}
 

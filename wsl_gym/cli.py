@@ -78,10 +78,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from baselines.benchmark import run_benchmark, table1
 
     start = time.perf_counter()
-    print(f"[5/5] short benchmark: 1 trial, budgets {DEMO_BUDGETS}, {DEMO_WINDOW}-frame "
-          f"stream window, {len(DEMO_POLICIES)} policies (the full one: wsl-gym benchmark)")
+    print(f"[5/5] short benchmark: 1 trial, budgets {DEMO_BUDGETS}, the first {DEMO_FRAMES} "
+          f"stream frames, {len(DEMO_POLICIES)} policies (the full one: wsl-gym benchmark)")
     rows = run_benchmark([root], 1, DEMO_BUDGETS, out / "benchmark", jobs=args.jobs,
-                         settings={"window": DEMO_WINDOW}, policies=DEMO_POLICIES)
+                         settings={"stream_range": (0, DEMO_FRAMES)}, policies=DEMO_POLICIES)
     print(table1(rows))
     print(f"{len(rows)} episodes in {time.perf_counter() - start:.0f} s; results, table1.md "
           f"and fig3_{args.preset}.png in {out / 'benchmark'}")
@@ -89,10 +89,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 DEMO_BUDGETS = [5, 10, 20]
-DEMO_WINDOW = 300
+DEMO_FRAMES = 300
 DEMO_POLICIES = ["supervised", "ss-baseline", "ss-positives", "uniform-random", "k-means",
                  "coin-flip", "fixed-window", "adaptive-window"]
-"""The demo's short benchmark: Table I's policies and the five AL ones on one window."""
+"""The demo's short benchmark: Table I's policies and the five AL ones on the stream's
+first frames (a window drawn at random may hold no CIV-passing frame)."""
 
 
 def _cmd_train_rpn(args: argparse.Namespace) -> int:
@@ -425,7 +426,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Make the default scenario (cached), draw its contact "
         "sheet, print its statistics, prepare its feature cache, fit the seed detector, "
         "print its seed and oracle test mAP, and run a short benchmark (1 trial, budgets "
-        "5/10/20, a 300-frame window) that prints Table I.",
+        "5/10/20, the first 300 stream frames) that prints Table I.",
     )
     p.add_argument("--preset", default="large-shift", help="scenario preset (default large-shift)")
     p.add_argument("--seed", type=int, default=0, help="rendering seed")
