@@ -191,9 +191,9 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     rows = run_benchmark([scenario], args.trials, budgets, args.out, jobs=args.jobs,
                          settings=settings, policies=policies)
     print(table1(rows))
-    print(f"{len(rows)} rows in {args.out} (results.json, results.csv, table1.md, "
-          f"fig3_{scenario.name}.png, al_ss_{scenario.name}.png) "
-          f"[{time.perf_counter() - start:.0f} s]")
+    files = ", ".join(sorted(p.name for p in args.out.iterdir() if p.suffix in (".json", ".csv",
+                                                                                 ".md", ".png")))
+    print(f"{len(rows)} rows in {args.out} ({files}) [{time.perf_counter() - start:.0f} s]")
     return 0
 
 
