@@ -253,7 +253,7 @@ def table1(rows: list[dict]) -> str:
     lines = ["| scenario | Supervised | SS baseline | SS positives-only | SS frames (baseline / "
              "positives-only) | SS baseline negatives on hidden objects |",
              "|---|---|---|---|---|---|"]
-    for scenario in sorted({r["scenario"] for r in rows}):
+    for scenario in sorted({r["scenario"] for r in rows if r["policy"] in BUDGET_FREE}):
         def of(name, key, scenario=scenario):
             return [r[key] for r in rows if r["scenario"] == scenario and r["policy"] == name]
 
@@ -266,7 +266,8 @@ def table1(rows: list[dict]) -> str:
                      f"{_pm(frames['ss-baseline'], 100, '%')} / "
                      f"{_pm(frames['ss-positives'], 100, '%')} | "
                      f"{_on_objects(rows, scenario)} |")
-    return "\n".join(lines) + "\n" + _agents_table(rows)
+    table = "\n".join(lines) + "\n" if len(lines) > 2 else ""
+    return table + _agents_table(rows)
 
 
 def _agents_table(rows: list[dict]) -> str:
