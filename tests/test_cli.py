@@ -10,7 +10,7 @@ import pytest
 from wsl_gym.cli import build_parser, main
 
 SUBCOMMANDS = ["make-scenario", "show-scenario", "train-rpn", "prepare", "seed", "benchmark",
-               "demo"]
+               "train", "evaluate", "sweep", "demo"]
 
 
 def test_every_subcommand_is_listed():
