@@ -35,9 +35,23 @@ def _curve(rows: list[dict], scenario: str, policy: str) -> tuple[np.ndarray, ..
     return np.array(budgets), np.array(means), np.array(stds)
 
 
+def _mean(rows: list[dict], scenario: str, policy: str) -> float | None:
+    values = [r["map_test"] * 100 for r in rows
+              if r["scenario"] == scenario and r["policy"] == policy]
+    return float(np.mean(values)) if values else None
+
+
 def _plot(rows: list[dict], scenario: str, path: str | Path, suffix: str, title: str,
           learned: bool = False) -> None:
     fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    if suffix:  # each combination's AL policy alone, dashed, and the SS policy alone
+        for name, colour in COLOURS.items():
+            b, m, _ = _curve(rows, scenario, name)
+            if len(b) and len(_curve(rows, scenario, name + suffix)[0]):
+                ax.plot(b, m, linestyle=":", color=colour, alpha=0.7, label=f"{name} alone")
+        ss = _mean(rows, scenario, suffix.lstrip("+"))
+        if ss is not None:
+            ax.axhline(ss, color="black", linestyle=":", label=f"{suffix.lstrip('+')} alone")
     curves = {name + suffix: colour for name, colour in COLOURS.items()}
     if learned:
         agents = sorted({r["policy"] for r in rows
@@ -47,12 +61,11 @@ def _plot(rows: list[dict], scenario: str, path: str | Path, suffix: str, title:
     for name, colour in curves.items():
         b, m, s = _curve(rows, scenario, name)
         if len(b):
-            ax.plot(b, m, marker="o", color=colour, label=name)
+            ax.errorbar(b, m, yerr=s, marker="o", color=colour, capsize=3, label=name)
             ax.fill_between(b, m - s, m + s, color=colour, alpha=0.15)
-    sup = [r["map_test"] * 100 for r in rows
-           if r["scenario"] == scenario and r["policy"] == "supervised"]
-    if sup:
-        ax.axhline(np.mean(sup), color="grey", linestyle="--", label="supervised (seed)")
+    sup = _mean(rows, scenario, "supervised")
+    if sup is not None:
+        ax.axhline(sup, color="grey", linestyle="--", label="supervised (seed)")
     budgets = sorted({r["budget"] for r in rows if r["scenario"] == scenario and r["budget"]})
     ax.set_xscale("log", base=2)
     ax.set_xticks(budgets, [str(b) for b in budgets])
@@ -76,5 +89,6 @@ def plot_al(rows: list[dict], scenario: str, path: str | Path) -> None:
 
 
 def plot_al_ss(rows: list[dict], scenario: str, path: str | Path) -> None:
-    """The AL + SS positives-only combinations, test mAP vs budget, std bands."""
+    """The AL + SS positives-only combinations, test mAP vs budget, std bands; each AL
+    policy alone (dotted) and SS positives-only alone for reference."""
     _plot(rows, scenario, path, "+ss-positives", "AL + SS positives-only")
