@@ -46,13 +46,13 @@ def test_train_writes_a_loadable_model_and_its_run(model, root):
 
 
 def test_evaluation_is_deterministic_by_seed_and_joins_the_tables(model, root, tmp_path):
-    runs = [run_benchmark([root], 2, [2], tmp_path / name, jobs=1, policies=[str(model)],
+    runs = [run_benchmark([root], 1, [2, 4], tmp_path / name, jobs=1, policies=[str(model)],
                           progress=False) for name in ("a", "b")]
     assert [r["policy"] for r in runs[0]] == ["maskable_ppo:mppo"] * 2
     for ra, rb in zip(*runs, strict=True):
         for key in ("map_test", "queries_used", "queried_frames", "pseudo_labeled"):
             assert ra[key] == rb[key]
-    assert all(r["queries_used"] <= 2 for r in runs[0])
+    assert [r["queries_used"] <= r["budget"] for r in runs[0]] == [True, True]
     table = (tmp_path / "a" / "table1.md").read_text()
     assert "| tiny | maskable_ppo:mppo |" in table
     # a paper policy run later into the same folder keeps the agent's rows
