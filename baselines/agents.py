@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import gymnasium as gym
@@ -81,11 +81,6 @@ class TrainConfig:
                              f"{self.n_envs})")
         if not 0 < self.train_share < 1:
             raise ValueError(f"train_share must be in (0, 1) (found {self.train_share})")
-
-    @classmethod
-    def from_dict(cls, data: dict) -> TrainConfig:
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in data.items() if k in names})
 
 
 def _make_env(scenario: str, settings: dict, seed: int, threads: int):
