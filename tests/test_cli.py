@@ -10,7 +10,7 @@ import pytest
 from wsl_gym.cli import build_parser, main
 
 SUBCOMMANDS = ["make-scenario", "show-scenario", "train-rpn", "prepare", "seed", "benchmark",
-               "train", "evaluate", "sweep", "demo"]
+               "train", "evaluate", "compare", "sweep", "demo"]
 
 
 def test_every_subcommand_is_listed():
@@ -58,3 +58,18 @@ def test_seed_prints_and_writes_the_figures(tiny_features, tmp_path, capsys):
 def test_seed_without_features_says_what_to_run(tiny_dir, capsys):
     assert main(["seed", str(tiny_dir)]) == 2
     assert "wsl-gym prepare" in capsys.readouterr().err
+
+
+def test_compare_writes_agents_md_and_refuses_results_without_agents(tmp_path, capsys):
+    rows = [{"scenario": "w", "policy": p, "budget": 10, "trial": t, "map_test": m}
+            for p, m in (("k-means", 0.8), ("adaptive-window", 0.7), ("ppo:a_s0", 0.6))
+            for t in range(2)]
+    (tmp_path / "results.json").write_text(json.dumps({"rows": rows[:4]}))
+    assert main(["compare", "--results", str(tmp_path), "--budgets", "10"]) == 2
+    assert "no rows of a trained agent" in capsys.readouterr().err
+    (tmp_path / "results.json").write_text(json.dumps({"rows": rows}))
+    assert main(["compare", "--results", str(tmp_path), "--budgets", "10"]) == 0
+    table = (tmp_path / "agents.md").read_text()
+    assert "| w | ppo:a | learned | 60.0 ± 0.0 |" in table
+    assert main(["compare", "--results", str(tmp_path / "none")]) == 2
+    assert "none/results.json" in capsys.readouterr().err

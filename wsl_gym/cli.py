@@ -228,12 +228,32 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from wsl_gym.envs.assets import resolve_scenario
 
     budgets = _budgets(args.budgets)
+    settings = {} if args.window is None else {"window": args.window}
     rows = run_benchmark([resolve_scenario(args.scenario)], args.trials, budgets, args.out,
-                         jobs=args.jobs, policies=[str(args.policy)])
+                         jobs=args.jobs, settings=settings, policies=[str(args.policy)])
     print(table1(rows))
     name = policy_name(str(args.policy))
     print(f"{sum(r['policy'] == name for r in rows)} rows of {name} added to "
           f"{args.out / 'results.json'}")
+    return 0
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    import json
+
+    from baselines.compare import compare_table
+    from wsl_gym._io import atomic_write_bytes
+
+    results = args.results / "results.json"
+    if not results.exists():
+        raise FileNotFoundError(f"no benchmark results at {results}")
+    table = compare_table(json.loads(results.read_text())["rows"], _budgets(args.budgets),
+                          args.models, args.heuristics)
+    if not table:
+        raise ValueError(f"{results} holds no rows of a trained agent; run `wsl-gym "
+                         f"evaluate` first")
+    atomic_write_bytes(args.results / "agents.md", table.encode())
+    print(table + f"written to {args.results / 'agents.md'}")
     return 0
 
 
@@ -253,6 +273,12 @@ def _budgets(text: str) -> list[int]:
     if not budgets or min(budgets) < 0:
         raise ValueError(f"--budgets must be comma-separated integers >= 0 (found {text!r})")
     return budgets
+
+
+def _add_window_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--window", type=int, default=None,
+                   help="frames per episode, its start drawn by the trial seed (default: the "
+                   "whole stream)")
 
 
 def _add_env_arguments(p: argparse.ArgumentParser) -> None:
@@ -362,8 +388,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=jobs_default, help="worker processes")
     p.add_argument("--policies", default=None,
                    help="comma-separated policy names (default: all of them)")
-    p.add_argument("--window", type=int, default=None,
-                   help="frames per episode (default: the whole stream)")
+    _add_window_argument(p)
     p.set_defaults(func=_cmd_benchmark)
 
     p = sub.add_parser(
@@ -392,8 +417,9 @@ def build_parser() -> argparse.ArgumentParser:
         "evaluate",
         help="evaluate a trained model like the paper's policies, add it to the benchmark",
         description="Run a trained model (.zip) through the benchmark's evaluation loop on "
-        "whole streams of a scenario (held-out when it was trained elsewhere) for each "
-        "budget and trial; add its rows to --out's results and redraw Table I and Fig. 3.",
+        "whole streams (or --window frames) of a scenario (held-out when it was trained "
+        "elsewhere) for each budget and trial; add its rows to --out's results and redraw "
+        "Table I and Fig. 3.",
     )
     p.add_argument("--policy", type=Path, required=True, help="the model's .zip")
     p.add_argument("--scenario", default="large-shift", help="preset name or scenario dir")
@@ -401,7 +427,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--budgets", default="10,40", help="comma-separated budgets")
     p.add_argument("--out", type=Path, default=Path("results"), help="benchmark folder")
     p.add_argument("--jobs", type=int, default=jobs_default, help="worker processes")
+    _add_window_argument(p)
     p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser(
+        "compare",
+        help="learned agents against the best heuristics, mean ± 95%% CI per budget",
+        description="From a benchmark folder's results.json, write agents.md: per scenario "
+        "with trained-agent rows, the best AL heuristics (and the best stream-based one) and "
+        "each learned agent (models named NAME_s<seed> pooled as seeds of one agent), test "
+        "mAP mean ± 95%% CI per budget, training time and env steps per seed.",
+    )
+    p.add_argument("--results", type=Path, default=Path("results"), help="benchmark folder")
+    p.add_argument("--models", type=Path, nargs="*", default=[],
+                   help="the agents' .zip files (their .json run records give the costs)")
+    p.add_argument("--budgets", default="10,40", help="comma-separated budgets")
+    p.add_argument("--heuristics", type=int, default=3, help="best heuristics listed")
+    p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser(
         "sweep",

@@ -270,6 +270,11 @@ class OnlineDetector:
         # C order: numpy's matmul takes its slow, non-BLAS loop on a transposed operand
         self._alpha32 = np.ascontiguousarray(self.alpha_, dtype=np.float32)
 
+    def __setstate__(self, state: dict) -> None:
+        vars(self).update(state)
+        if "alpha_" in state:  # pickles made before _solve kept C order
+            self._alpha32 = np.ascontiguousarray(self.alpha_, dtype=np.float32)
+
     def _max_score(self, K: np.ndarray) -> np.ndarray:
         return (K @ self._alpha32).max(1, initial=-np.inf) if len(K) else np.zeros(0)
 

@@ -1,0 +1,105 @@
+"""Learned agents against the best heuristics: test mAP per budget with 95% intervals.
+
+:func:`compare_table` reads benchmark rows (``results.json``) and, per scenario, ranks the
+paper's AL policies by their mean test mAP over the requested budgets, keeps the best
+``n_heuristics`` and the best stream-based one, and sets every learned agent beside them.
+Models named ``<name>_s<seed>`` (or ``-s<seed>``) are seeds of one agent: their rows (all
+seeds x trials) are pooled into one line, with the mean training time and env steps of
+their run records (``<model>.json``, :func:`baselines.agents.train`).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+from baselines.benchmark import AL_POLICIES, policy_name
+
+__all__ = ["STREAM_BASED", "agent_group", "compare_table", "confidence_interval"]
+
+STREAM_BASED = ("coin-flip", "fixed-window", "adaptive-window")
+"""The AL policies that decide frame by frame (the others read the whole pool)."""
+
+SEED_SUFFIX = re.compile(r"[_-]s\d+$")
+
+
+def agent_group(policy: str) -> str:
+    """The agent a row's policy belongs to: ``maskable_ppo:b10_s3`` -> ``maskable_ppo:b10``
+    (paper policies are their own group)."""
+    return SEED_SUFFIX.sub("", policy) if ":" in policy else policy
+
+
+def confidence_interval(values: Sequence[float], level: float = 0.95) -> tuple[float, float]:
+    """Mean and half-width of the Student-t interval of the mean (``nan`` below 2 values)."""
+    v = np.asarray(values, dtype=np.float64)
+    if len(v) == 0:
+        raise ValueError("confidence_interval needs at least one value")
+    if len(v) < 2:
+        return float(v.mean()), float("nan")
+    half = stats.t.ppf(0.5 + level / 2, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v))
+    return float(v.mean()), float(half)
+
+
+def _cell(values: list[float]) -> str:
+    if not values:
+        return "n/a"
+    mean, half = confidence_interval([100 * v for v in values])
+    return f"{mean:.1f} ± {half:.1f}" if np.isfinite(half) else f"{mean:.1f}"
+
+
+def _run_records(models: Sequence[str | Path]) -> dict[str, list[dict]]:
+    """Run records of the models, by agent group."""
+    out: dict[str, list[dict]] = {}
+    for model in models:
+        meta = Path(model).with_suffix(".json")
+        if not meta.exists():
+            raise FileNotFoundError(f"no run record {meta} beside the model {model}")
+        out.setdefault(agent_group(policy_name(str(model))), []).append(
+            json.loads(meta.read_text()))
+    return out
+
+
+def compare_table(rows: list[dict], budgets: Sequence[int], models: Sequence[str | Path] = (),
+                  n_heuristics: int = 3) -> str:
+    """Markdown: per scenario with learned rows, the best ``n_heuristics`` AL policies (and
+    the best stream-based one) and each learned agent, test mAP (×100) mean ± 95% CI per
+    budget over all their rows (seeds x trials), with n, training time and env steps."""
+    records = _run_records(models)
+    lines = ["| scenario | agent | kind | " + " | ".join(f"budget {b}" for b in budgets)
+             + " | n per budget | training time per seed | env steps per seed |",
+             "|---|---|---|" + "---|" * len(budgets) + "---|---|---|"]
+    scenarios = sorted({r["scenario"] for r in rows if ":" in r["policy"]})
+    for scenario in scenarios:
+        mine = [r for r in rows if r["scenario"] == scenario and r["budget"] in budgets]
+
+        def values(group: str, budget: int, mine=mine) -> list[float]:
+            return [r["map_test"] for r in mine
+                    if agent_group(r["policy"]) == group and r["budget"] == budget]
+
+        def score(name: str) -> float:
+            means = [np.mean(v) for b in budgets if (v := values(name, b))]
+            return float(np.mean(means)) if len(means) == len(budgets) else -np.inf
+
+        ranked = sorted((n for n in AL_POLICIES if score(n) > -np.inf), key=score, reverse=True)
+        stream = [n for n in ranked if n in STREAM_BASED][:1]
+        heuristics = ranked[:n_heuristics] + [n for n in stream if n not in ranked[:n_heuristics]]
+        learned = sorted({agent_group(r["policy"]) for r in mine if ":" in r["policy"]})
+        for name in heuristics + learned:
+            cells = [_cell(values(name, b)) for b in budgets]
+            n = "/".join(str(len(values(name, b))) for b in budgets)
+            if name in AL_POLICIES:
+                kind = "stream-based" if name in STREAM_BASED else "pool-based"
+                cost = "-", "-"
+            else:
+                kind, runs = "learned", records.get(name, [])
+                cost = ((f"{np.mean([r['train_seconds'] for r in runs]) / 60:.1f} min",
+                         f"{np.mean([r['env_steps'] for r in runs]):,.0f}")
+                        if runs else ("n/a", "n/a"))
+            lines.append(f"| {scenario} | {name} | {kind} | " + " | ".join(cells)
+                         + f" | {n} | {cost[0]} | {cost[1]} |")
+    return "\n".join(lines) + "\n" if scenarios else ""

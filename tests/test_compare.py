@@ -1,0 +1,56 @@
+"""The learned-vs-heuristics table: intervals, pooling of seeds, ranking."""
+
+import json
+
+import numpy as np
+import pytest
+
+from baselines.compare import agent_group, compare_table, confidence_interval
+
+
+def test_confidence_interval_matches_the_t_table():
+    values = [1.0, 2.0, 3.0, 4.0, 5.0]
+    mean, half = confidence_interval(values)
+    # t_{0.975, 4} = 2.7764 (printed tables); std (ddof 1) = sqrt(2.5)
+    assert mean == 3.0
+    assert half == pytest.approx(2.7764 * np.sqrt(2.5) / np.sqrt(5), rel=1e-4)
+    assert np.isnan(confidence_interval([2.0])[1])
+    with pytest.raises(ValueError):
+        confidence_interval([])
+
+
+def test_agent_group_pools_seeds_only_of_models():
+    assert agent_group("maskable_ppo:b10_s3") == "maskable_ppo:b10"
+    assert agent_group("ppo:run-s12") == "ppo:run"
+    assert agent_group("adaptive-window") == "adaptive-window"
+
+
+def _row(policy, budget, trial, m):
+    return {"scenario": "w", "policy": policy, "budget": budget, "trial": trial, "map_test": m}
+
+
+def test_compare_table_ranks_heuristics_and_pools_seeds(tmp_path):
+    rows = []
+    means = {"k-means": 0.80, "uniform-random": 0.78, "coin-flip": 0.70,
+             "fixed-window": 0.72, "adaptive-window": 0.75}
+    for name, m in means.items():
+        rows += [_row(name, b, t, m + 0.01 * t) for b in (10, 40) for t in range(3)]
+    for seed in range(2):
+        rows += [_row(f"maskable_ppo:b10_s{seed}", b, t, 0.5) for b in (10, 40)
+                 for t in range(2)]
+        (tmp_path / f"b10_s{seed}.json").write_text(json.dumps(
+            {"train_seconds": 60.0 * (seed + 1), "env_steps": 1000, "config": {
+                "algo": "maskable_ppo"}}))
+    models = [tmp_path / f"b10_s{seed}.zip" for seed in range(2)]
+    table = compare_table(rows, [10, 40], models, n_heuristics=2).splitlines()
+    body = [line.split(" | ")[1] for line in table[2:]]
+    # the two best, then the best stream-based one, then the learned agent
+    assert body == ["k-means", "uniform-random", "adaptive-window", "maskable_ppo:b10"]
+    learned = table[-1]
+    assert "| 50.0 ± 0.0 | 50.0 ± 0.0 | 4/4 | 1.5 min | 1,000 |" in learned
+    mean, half = confidence_interval([80.0, 81.0, 82.0])
+    assert f"{mean:.1f} ± {half:.1f}" in table[2]
+
+
+def test_compare_table_is_empty_without_learned_rows():
+    assert compare_table([_row("k-means", 10, 0, 0.8)], [10]) == ""
