@@ -204,9 +204,4 @@ def load_agent(path: str | Path, env: gym.Env | None = None) -> SB3Agent:
                     isinstance(ours, gym.spaces.Discrete) and theirs.n != ours.n):
                 raise ValueError(f"model {path} was trained on the {what} {theirs}, this env "
                                  f"has {ours}: it cannot act here")
-    agent = SB3Agent(model, name=path.stem)
-    settings = meta["config"].get("env", {})
-    # the benchmark gives the agent the CIV observation it was trained with
-    agent.pseudo_label = (settings.get("pseudo_label", "positives")
-                          if settings.get("cross_validate", True) else None)
-    return agent
+    return SB3Agent(model, name=path.stem, trained_with=meta["config"].get("env", {}))

@@ -113,8 +113,7 @@ def _episode(job: tuple) -> dict:
         policy = paper_policies()[name][0](trial)
     # one env per worker (its feature banks are large), set per episode; only SS
     # policies read CIV, so the others run without it
-    options = {"budget": budget, "pseudo_label": policy.pseudo_label or "positives",
-               "cross_validate": policy.pseudo_label is not None}
+    options = {"budget": budget, **policy.episode_options()}
     row = run_episode(policy, _ENVS[key], seed=trial, options=options)
     row.update({"scenario": Path(scenario).name, "policy": policy_name(name), "budget": budget,
                 "trial": trial, "settings": settings})

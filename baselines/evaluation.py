@@ -13,10 +13,19 @@ __all__ = ["SB3Agent", "run_episode"]
 
 class SB3Agent(Policy):
     """A trained Stable-Baselines3 model behind the policy interface (deterministic actions;
-    masks passed when the model takes them, as sb3-contrib's MaskablePPO does)."""
+    masks passed when the model takes them, as sb3-contrib's MaskablePPO does).
+    ``trained_with``: the env settings of its training, whose pseudo-label mode, CIV and
+    pseudo-label action it is evaluated with."""
 
-    def __init__(self, model, name: str = "sb3") -> None:
+    def __init__(self, model, name: str = "sb3", trained_with: dict | None = None) -> None:
         self.model, self.name = model, name
+        self.trained_with = dict(trained_with or {})
+
+    def episode_options(self) -> dict:
+        t = self.trained_with
+        return {"pseudo_label": t.get("pseudo_label", "positives"),
+                "cross_validate": t.get("cross_validate", True),
+                "allow_pseudo_label": t.get("allow_pseudo_label", True)}
 
     def reset(self, env) -> None:
         self.env = env

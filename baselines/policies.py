@@ -35,6 +35,13 @@ class Policy:
     def reset(self, env) -> None:
         """Start an episode of ``env`` (after ``env.reset``)."""
 
+    def episode_options(self) -> dict:
+        """The env's ``reset`` options this policy runs with: its pseudo-label mode, CIV
+        only for SS policies, and no pseudo-label action for the others."""
+        ss = self.pseudo_label is not None
+        return {"pseudo_label": self.pseudo_label or "positives", "cross_validate": ss,
+                "allow_pseudo_label": ss}
+
     def predict(self, obs: np.ndarray, info: dict) -> int:
         return int(Action.SKIP)
 

@@ -85,6 +85,20 @@ def test_budget_masks_and_invalid_queries(root):
     assert info["invalid_action"] and info["queries_used"] == 2 and info["budget_left"] == 0
 
 
+def test_query_only_masks_pseudo_label_and_treats_it_as_skip(root):
+    env = make(root, allow_pseudo_label=False, cross_validate=False)
+    env.reset(seed=0)
+    u = env.unwrapped
+    assert u.action_masks().tolist() == [True, True, False]
+    n_rows = u.detector.n_rows_
+    for _ in range(3):
+        _, _, _, _, info = env.step(Action.PSEUDO_LABEL)
+        assert info["invalid_action"] and info["pseudo_labeled"] == 0
+    assert u.detector.n_rows_ == n_rows and not u.detector._pending_rows
+    env.reset(seed=0, options={"allow_pseudo_label": True})
+    assert u.action_masks().tolist() == [True, True, True]
+
+
 def test_reset_options_set_this_episode_only(root):
     env = make(root, budget=2)
     u = env.unwrapped

@@ -202,7 +202,8 @@ ALGO_HELP = "ppo, a2c, dqn or maskable_ppo (default; sb3-contrib, uses the actio
 
 def _env_settings(args: argparse.Namespace) -> dict:
     return {"window": args.window, "budget": args.budget, "pseudo_label": args.pseudo_label,
-            "cross_validate": not args.no_civ}
+            "cross_validate": not (args.no_civ or args.query_only),
+            "allow_pseudo_label": not args.query_only}
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -287,7 +288,9 @@ def _add_env_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pseudo-label", default="positives", choices=["positives", "all"],
                    help="what the pseudo-label action adds (default positives)")
     p.add_argument("--no-civ", action="store_true",
-                   help="no CIV in the observation (faster; for query-only agents)")
+                   help="no CIV in the observation (faster; pseudo-labels then go unchecked)")
+    p.add_argument("--query-only", action="store_true",
+                   help="an AL agent: no pseudo-label action (masked) and no CIV")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -51,7 +51,10 @@ class StreamLabelingConfig:
     trials draw from ``civ.seed``, fixed by default, so the disk cache of stitched images
     serves every detector seed. ``cross_validate``: run CIV on each frame's confident detections
     (``False`` leaves the observation's ``civ_score`` and ``civ_passed`` at 0: for agents
-    that never pseudo-label, it saves the CIV work). ``detector``, ``civ``: their configs.
+    that never pseudo-label, it saves the CIV work). ``allow_pseudo_label``: ``False``
+    makes the env query-only (``action_masks()`` hides pseudo-label, and an unmasked one
+    is a skip flagged ``info["invalid_action"]``): for AL agents, which would otherwise
+    pseudo-label blindly without CIV. ``detector``, ``civ``: their configs.
     """
 
     budget: int = 20
@@ -64,6 +67,7 @@ class StreamLabelingConfig:
     score_threshold: float = DETECTION_THRESHOLD
     seed: int = 0
     cross_validate: bool = True
+    allow_pseudo_label: bool = True
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     civ: CIVConfig = field(default_factory=CIVConfig)
 
@@ -94,7 +98,7 @@ class StreamPool:
     frame_ids: tuple[str, ...]
 
 
-EPISODE_SETTINGS = ("budget", "pseudo_label", "cross_validate")
+EPISODE_SETTINGS = ("budget", "pseudo_label", "cross_validate", "allow_pseudo_label")
 """Settings that ``reset(options=...)`` may override for one episode."""
 
 OBSERVATION_NAMES = (
@@ -119,7 +123,8 @@ class StreamLabelingEnv(gym.Env):
 
     **Action space** ``Discrete(3)``, see :class:`Action`. A query with no budget left is
     treated as a skip and flagged ``info["invalid_action"] = True``; ``action_masks()``
-    hides it (sb3-contrib's MaskablePPO convention). An action outside the space raises.
+    hides it (sb3-contrib's MaskablePPO convention). So is a pseudo-label when
+    ``allow_pseudo_label`` is off. An action outside the space raises.
 
     **Observation** ``Box(11,)`` float32, all from what the robot knows at that moment:
 
@@ -147,8 +152,8 @@ class StreamLabelingEnv(gym.Env):
 
     **reset options**: ``start`` (first frame of the window; drawn from the episode seed when
     absent) and any of :data:`EPISODE_SETTINGS` (``budget``, ``pseudo_label``,
-    ``cross_validate``), which override the config for that episode only, so one env
-    (whose feature banks are large) serves a whole benchmark.
+    ``cross_validate``, ``allow_pseudo_label``), which override the config for that
+    episode only, so one env (whose feature banks are large) serves a whole benchmark.
 
     **Episode end**: ``terminated`` after the last frame of the stream (or window); the
     env never truncates (wrap it in ``TimeLimit`` for that).
@@ -299,8 +304,10 @@ class StreamLabelingEnv(gym.Env):
         return self._episode.budget
 
     def action_masks(self) -> np.ndarray:
-        """Valid actions now, ``(3,)`` bool: query is hidden once the budget is spent."""
-        return np.array([True, self._queries < self._episode.budget, True])
+        """Valid actions now, ``(3,)`` bool: query is hidden once the budget is spent,
+        pseudo-label when ``allow_pseudo_label`` is off."""
+        return np.array([True, self._queries < self._episode.budget,
+                         self._episode.allow_pseudo_label])
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
         if self.detector is None:
@@ -311,7 +318,7 @@ class StreamLabelingEnv(gym.Env):
         cfg = self.config
         i = int(self._frames[self._t])
         reward, invalid = 0.0, False
-        if action == Action.QUERY and self._queries >= self._episode.budget:
+        if not self.action_masks()[action]:
             action, invalid = Action.SKIP, True
         if action == Action.QUERY:
             self.detector.add(self._stream.ground_truth(i))
