@@ -4,7 +4,8 @@ Runs ``--episodes`` whole episodes (retrains and CIV included) on a scenario (de
 ``large-shift``) after one warm-up episode (the first pass computes the stream's kernel
 rows and fills the CIV cache: its time is printed separately). Reference in the same
 process: the skip-only policy (no retrains, no labels), the floor of the env's per-step
-cost. Goal: >= 500 steps/s.
+cost. Goal: >= 500 steps/s. ``--window 300 --budget 10 --query-only`` measures the regime
+the learned agents train in (300-frame windows, no pseudo-labels, no CIV).
 
     python benchmarks/env_speed.py [--scenario large-shift] [--episodes 2]
 """
@@ -39,10 +40,15 @@ def main() -> None:
     parser.add_argument("--scenario", default="large-shift")
     parser.add_argument("--episodes", type=int, default=2)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--window", type=int, default=None, help="frames per episode")
+    parser.add_argument("--budget", type=int, default=20)
+    parser.add_argument("--query-only", action="store_true", help="no pseudo-labels, no CIV")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     start = time.perf_counter()
-    env = gym.make(wsl_gym.ENV_IDS[0], scenario=args.scenario)
+    env = gym.make(wsl_gym.ENV_IDS[0], scenario=args.scenario, window=args.window,
+                   budget=args.budget, cross_validate=not args.query_only,
+                   allow_pseudo_label=not args.query_only)
     print(f"make: {time.perf_counter() - start:.1f} s")
     steps, seconds = run(env, "random", 0)
     print(f"warm-up episode: {steps} steps in {seconds:.1f} s ({steps / seconds:.0f} steps/s)")
