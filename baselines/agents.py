@@ -12,7 +12,6 @@ env's.
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import asdict, dataclass, field
@@ -25,7 +24,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
 import wsl_gym
-from baselines.evaluation import SB3Agent
+from baselines.evaluation import SB3Agent, run_record
 from wsl_gym._io import atomic_write_json
 from wsl_gym._progress import progress_bar
 
@@ -190,12 +189,11 @@ def load_agent(path: str | Path, env: gym.Env | None = None) -> SB3Agent:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no model at {path}")
-    meta_path = path.with_suffix(".json")
-    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    meta = run_record(path)
     algo = meta.get("config", {}).get("algo")
     if algo is None:
-        raise ValueError(f"{meta_path} is missing or has no config.algo: cannot tell which "
-                         f"algorithm saved {path}")
+        raise ValueError(f"{path.with_suffix('.json')} is missing or has no config.algo: "
+                         f"cannot tell which algorithm saved {path}")
     model = algorithm(algo).load(path, device="cpu")
     if env is not None:
         for what in ("observation_space", "action_space"):

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from baselines.evaluation import run_episode
+from baselines.evaluation import run_episode, run_record
 from baselines.policies import (
     AdaptiveWindow,
     CoinFlip,
@@ -88,8 +88,7 @@ def policy_name(policy: str) -> str:
     """The rows' name of a policy: its own, or ``<algo>:<model>`` for a trained model."""
     if not is_model(policy):
         return policy
-    meta = Path(policy).with_suffix(".json")
-    algo = json.loads(meta.read_text())["config"]["algo"] if meta.exists() else "sb3"
+    algo = run_record(policy).get("config", {}).get("algo", "sb3")
     return f"{algo}:{Path(policy).stem}"
 
 

@@ -10,7 +10,6 @@ their run records (``<model>.json``, :func:`baselines.agents.train`).
 
 from __future__ import annotations
 
-import json
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 from scipy import stats
 
 from baselines.benchmark import AL_POLICIES, policy_name
+from baselines.evaluation import run_record
 
 __all__ = ["STREAM_BASED", "agent_group", "compare_table", "confidence_interval"]
 
@@ -56,11 +56,11 @@ def _run_records(models: Sequence[str | Path]) -> dict[str, list[dict]]:
     """Run records of the models, by agent group."""
     out: dict[str, list[dict]] = {}
     for model in models:
-        meta = Path(model).with_suffix(".json")
-        if not meta.exists():
-            raise FileNotFoundError(f"no run record {meta} beside the model {model}")
-        out.setdefault(agent_group(policy_name(str(model))), []).append(
-            json.loads(meta.read_text()))
+        record = run_record(model)
+        if not record:
+            raise FileNotFoundError(f"no run record {Path(model).with_suffix('.json')} "
+                                    f"beside the model {model}")
+        out.setdefault(agent_group(policy_name(str(model))), []).append(record)
     return out
 
 

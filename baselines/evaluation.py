@@ -2,13 +2,22 @@
 
 from __future__ import annotations
 
+import json
 import time
+from pathlib import Path
 
 import numpy as np
 
 from baselines.policies import Policy
 
-__all__ = ["SB3Agent", "run_episode"]
+__all__ = ["SB3Agent", "run_episode", "run_record"]
+
+
+def run_record(model: str | Path) -> dict:
+    """The run record ``<model>.json`` that :func:`baselines.agents.train` writes beside a
+    model's ``.zip`` (``{}`` when there is none)."""
+    path = Path(model).with_suffix(".json")
+    return json.loads(path.read_text()) if path.exists() else {}
 
 
 class SB3Agent(Policy):
