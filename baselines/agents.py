@@ -143,7 +143,7 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True) -> dict:
     out = Path(out).with_suffix("")
     out.parent.mkdir(parents=True, exist_ok=True)
     train_range, val_range = stream_split(config.scenario, config.train_share)
-    settings = {"seed": 0, **config.env}
+    settings = {"seed": 0, "report_test": False, **config.env}  # no test mAP: unread
     envs = make_vec_env(config.scenario, {**settings, "stream_range": train_range},
                         config.n_envs, config.seed, config.threads)
     eval_env = make_vec_env(config.scenario, {**settings, "stream_range": val_range}, 1,

@@ -86,7 +86,7 @@ def test_budget_masks_and_invalid_queries(root):
 
 
 def test_query_only_masks_pseudo_label_and_treats_it_as_skip(root):
-    env = make(root, allow_pseudo_label=False, cross_validate=False)
+    env = make(root, allow_pseudo_label=False, cross_validate=False, report_test=False)
     env.reset(seed=0)
     u = env.unwrapped
     assert u.action_masks().tolist() == [True, True, False]
@@ -95,6 +95,10 @@ def test_query_only_masks_pseudo_label_and_treats_it_as_skip(root):
         _, _, _, _, info = env.step(Action.PSEUDO_LABEL)
         assert info["invalid_action"] and info["pseudo_labeled"] == 0
     assert u.detector.n_rows_ == n_rows and not u.detector._pending_rows
+    terminated = False
+    while not terminated:
+        _, _, terminated, _, info = env.step(Action.SKIP)
+    assert "map_test" not in info  # report_test off
     env.reset(seed=0, options={"allow_pseudo_label": True})
     assert u.action_masks().tolist() == [True, True, True]
 

@@ -54,7 +54,9 @@ class StreamLabelingConfig:
     that never pseudo-label, it saves the CIV work). ``allow_pseudo_label``: ``False``
     makes the env query-only (``action_masks()`` hides pseudo-label, and an unmasked one
     is a skip flagged ``info["invalid_action"]``): for AL agents, which would otherwise
-    pseudo-label blindly without CIV. ``detector``, ``civ``: their configs.
+    pseudo-label blindly without CIV. ``report_test``: ``False`` skips the test mAP at the
+    episode's end (``info`` then has no ``map_test``; ~0.8 s on a 500-frame test split, which
+    training never reads). ``detector``, ``civ``: their configs.
     """
 
     budget: int = 20
@@ -68,6 +70,7 @@ class StreamLabelingConfig:
     seed: int = 0
     cross_validate: bool = True
     allow_pseudo_label: bool = True
+    report_test: bool = True
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     civ: CIVConfig = field(default_factory=CIVConfig)
 
@@ -172,7 +175,8 @@ class StreamLabelingEnv(gym.Env):
     ``invalid_action``, ``civ_passed``, and two diagnostics an agent must not use (they
     read the hidden ground truth): ``pseudo_negatives`` (background RoIs added as negatives
     by pseudo-labels so far) and ``pseudo_negatives_on_objects`` (those with IoU >= 0.5
-    with a hidden object: the SS baseline's false negatives); at the end also ``map_test``.
+    with a hidden object: the SS baseline's false negatives); at the end also ``map_test``
+    (unless ``report_test`` is off).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -345,10 +349,10 @@ class StreamLabelingEnv(gym.Env):
             self._pending = False
         reward += cfg.reward_scale * gain
         info = self._info(gain, invalid)
-        if terminated:
-            info["map_test"] = self.detector.evaluate(self._test).map
-        else:
+        if not terminated:
             self._observe()
+        elif cfg.report_test:
+            info["map_test"] = self.detector.evaluate(self._test).map
         return self._obs.copy(), float(reward), terminated, False, info
 
     def _count_negatives_on_objects(self, i: int) -> None:
