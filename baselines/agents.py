@@ -155,7 +155,7 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True) -> dict:
         Eval = EvalCallback
     every = max(1, config.eval_every // config.n_envs)
     evaluation = Eval(eval_env, n_eval_episodes=config.eval_episodes, eval_freq=every,
-                      log_path=str(out) + "_checkpoints", deterministic=True, verbose=0)
+                      log_path=str(out) + "_checkpoints", deterministic=False, verbose=0)
     callbacks = [evaluation, CheckpointCallback(max(1, config.checkpoint_every // config.n_envs),
                                                 str(out) + "_checkpoints", out.name)]
     if progress:
@@ -183,9 +183,11 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True) -> dict:
     return record
 
 
-def load_agent(path: str | Path, env: gym.Env | None = None) -> SB3Agent:
-    """The model saved at ``path`` (``.zip``; its ``.json`` says the algorithm) as a policy.
-    With ``env``, a model trained on other observation or action spaces is refused."""
+def load_agent(path: str | Path, env: gym.Env | None = None,
+               deterministic: bool = False) -> SB3Agent:
+    """The model saved at ``path`` (``.zip``; its ``.json`` says the algorithm) as a policy
+    (sampled or argmax actions, :class:`~baselines.evaluation.SB3Agent`). With ``env``, a
+    model trained on other observation or action spaces is refused."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no model at {path}")
@@ -202,4 +204,5 @@ def load_agent(path: str | Path, env: gym.Env | None = None) -> SB3Agent:
                     isinstance(ours, gym.spaces.Discrete) and theirs.n != ours.n):
                 raise ValueError(f"model {path} was trained on the {what} {theirs}, this env "
                                  f"has {ours}: it cannot act here")
-    return SB3Agent(model, name=path.stem, trained_with=meta["config"].get("env", {}))
+    return SB3Agent(model, name=path.stem, trained_with=meta["config"].get("env", {}),
+                    deterministic=deterministic)

@@ -21,14 +21,21 @@ def run_record(model: str | Path) -> dict:
 
 
 class SB3Agent(Policy):
-    """A trained Stable-Baselines3 model behind the policy interface (deterministic actions;
-    masks passed when the model takes them, as sb3-contrib's MaskablePPO does).
-    ``trained_with``: the env settings of its training, whose pseudo-label mode, CIV and
-    pseudo-label action it is evaluated with."""
+    """A trained Stable-Baselines3 model behind the policy interface (masks passed when the
+    model takes them, as sb3-contrib's MaskablePPO does). ``trained_with``: the env
+    settings of its training, whose pseudo-label mode, CIV and pseudo-label action it is
+    evaluated with.
 
-    def __init__(self, model, name: str = "sb3", trained_with: dict | None = None) -> None:
+    Actions are sampled from the policy (``deterministic=False``, the default), seeded at
+    each ``reset`` from the episode's seed, so an evaluation is still repeatable: querying
+    is a rare action, and the argmax of a policy that queries 3% of the frames never
+    queries. ``deterministic=True`` takes the argmax instead."""
+
+    def __init__(self, model, name: str = "sb3", trained_with: dict | None = None,
+                 deterministic: bool = False) -> None:
         self.model, self.name = model, name
         self.trained_with = dict(trained_with or {})
+        self.deterministic = deterministic
 
     def episode_options(self) -> dict:
         t = self.trained_with
@@ -37,13 +44,17 @@ class SB3Agent(Policy):
                 "allow_pseudo_label": t.get("allow_pseudo_label", True)}
 
     def reset(self, env) -> None:
+        import torch
+
         self.env = env
+        # SB3 samples from torch's global generator: seed it from the episode's seed
+        torch.manual_seed(int(env.unwrapped.np_random.integers(2**31)))
 
     def predict(self, obs: np.ndarray, info: dict) -> int:
         kwargs = {}
         if "action_masks" in self.model.predict.__code__.co_varnames:
             kwargs["action_masks"] = self.env.unwrapped.action_masks()
-        action, _ = self.model.predict(obs, deterministic=True, **kwargs)
+        action, _ = self.model.predict(obs, deterministic=self.deterministic, **kwargs)
         return int(action)
 
 
