@@ -27,6 +27,7 @@ import wsl_gym
 from baselines.evaluation import SB3Agent, run_record
 from wsl_gym._io import atomic_write_json
 from wsl_gym._progress import progress_bar
+from wsl_gym.envs import PacingShaping
 
 __all__ = ["ALGORITHMS", "TrainConfig", "algorithm", "load_agent", "make_vec_env", "train"]
 
@@ -57,6 +58,8 @@ class TrainConfig:
     (:class:`~wsl_gym.envs.StreamLabelingConfig`; by default 300-frame windows, budget
     10). ``eval_every`` / ``eval_episodes``: periodic evaluation on validation windows
     (env steps between evaluations, counted over all envs); ``checkpoint_every`` likewise.
+    ``pace_shaping``: weight of :class:`~wsl_gym.envs.PacingShaping` on the training envs
+    (0: the env's own reward; the validation envs are never shaped).
     ``hyperparameters``: keyword arguments of the algorithm (SB3's defaults otherwise).
     ``threads``: torch threads per env (default: cores / ``n_envs``)."""
 
@@ -70,6 +73,7 @@ class TrainConfig:
     eval_every: int = 5_000
     eval_episodes: int = 2
     checkpoint_every: int = 10_000
+    pace_shaping: float = 0.0
     hyperparameters: dict = field(default_factory=dict)
     threads: int | None = None
 
@@ -82,12 +86,13 @@ class TrainConfig:
             raise ValueError(f"train_share must be in (0, 1) (found {self.train_share})")
 
 
-def _make_env(scenario: str, settings: dict, seed: int, threads: int):
+def _make_env(scenario: str, settings: dict, seed: int, threads: int, shaping: float):
     def init() -> gym.Env:
         import torch
 
         torch.set_num_threads(threads)  # envs x threads <= cores: no oversubscription
-        env = Monitor(gym.make(wsl_gym.ENV_IDS[0], scenario=scenario, **settings))
+        env = gym.make(wsl_gym.ENV_IDS[0], scenario=scenario, **settings)
+        env = Monitor(PacingShaping(env, shaping) if shaping else env)
         env.reset(seed=seed)
         return env
 
@@ -108,11 +113,12 @@ def stream_split(scenario: str, train_share: float) -> tuple[tuple[int, int], tu
 
 
 def make_vec_env(scenario: str, settings: dict, n_envs: int, seed: int,
-                 threads: int | None = None) -> VecEnv:
+                 threads: int | None = None, shaping: float = 0.0) -> VecEnv:
     """``n_envs`` monitored envs (``SubprocVecEnv`` when > 1), env ``k`` seeded ``seed + k``,
-    each with ``threads`` torch threads (default: cores / ``n_envs``)."""
+    each with ``threads`` torch threads (default: cores / ``n_envs``), their rewards
+    shaped by :class:`~wsl_gym.envs.PacingShaping` of weight ``shaping`` when > 0."""
     threads = threads or max(1, (os.cpu_count() or 1) // n_envs)
-    fns = [_make_env(scenario, settings, seed + k, threads) for k in range(n_envs)]
+    fns = [_make_env(scenario, settings, seed + k, threads, shaping) for k in range(n_envs)]
     if n_envs == 1:
         return DummyVecEnv(fns)
     return SubprocVecEnv(fns, start_method="forkserver")
@@ -145,7 +151,7 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True) -> dict:
     train_range, val_range = stream_split(config.scenario, config.train_share)
     settings = {"seed": 0, "report_test": False, **config.env}  # no test mAP: unread
     envs = make_vec_env(config.scenario, {**settings, "stream_range": train_range},
-                        config.n_envs, config.seed, config.threads)
+                        config.n_envs, config.seed, config.threads, config.pace_shaping)
     eval_env = make_vec_env(config.scenario, {**settings, "stream_range": val_range}, 1,
                             10_000 + config.seed, config.threads)
     cls = algorithm(config.algo)

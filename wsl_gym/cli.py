@@ -215,7 +215,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     config = TrainConfig(algo=args.algo, scenario=args.scenario, timesteps=args.timesteps,
                          seed=args.seed, n_envs=args.n_envs, env=_env_settings(args),
                          eval_every=args.eval_every, eval_episodes=args.eval_episodes,
-                         hyperparameters=hyper, threads=args.threads)
+                         pace_shaping=args.pace_shaping, hyperparameters=hyper,
+                         threads=args.threads)
     record = train(config, args.out)
     last = record["evaluations"][-1]["mean_return"] if record["evaluations"] else float("nan")
     print(f"{args.algo}: {record['env_steps']} env steps in {record['train_seconds']:.0f} s; "
@@ -413,6 +414,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help='JSON of algorithm keyword arguments, e.g. \'{"n_steps": 256}\'')
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads per env (default: cores / n-envs)")
+    p.add_argument("--pace-shaping", type=float, default=0.0,
+                   help="weight of the pacing reward shaping on the training envs (0: none; "
+                   "the episode return is unchanged, wsl_gym.envs.PacingShaping)")
     _add_env_arguments(p)
     p.set_defaults(func=_cmd_train)
 

@@ -1,5 +1,6 @@
 """Gymnasium environments: StreamLabelingEnv and its registered ids."""
 
+from wsl_gym.envs.shaping import PacingShaping
 from wsl_gym.envs.stream_labeling import (
     Action,
     StreamLabelingConfig,
@@ -7,4 +8,5 @@ from wsl_gym.envs.stream_labeling import (
     StreamPool,
 )
 
-__all__ = ["Action", "StreamLabelingConfig", "StreamLabelingEnv", "StreamPool"]
+__all__ = ["Action", "PacingShaping", "StreamLabelingConfig", "StreamLabelingEnv",
+           "StreamPool"]
