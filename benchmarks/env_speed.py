@@ -1,8 +1,9 @@
 """Steps per second of StreamLabelingEnv under a random policy, amortised over episodes.
 
 Runs ``--episodes`` whole episodes (retrains and CIV included) on a scenario (default
-``large-shift``) after one warm-up episode (the first pass computes the stream's kernel
-rows and fills the CIV cache: its time is printed separately). Reference in the same
+``large-shift``) after the stream's kernel rows are computed (``env.precompute()``, timed
+apart: episodes otherwise compute them on a frame's first visit) and one warm-up episode
+(which fills the CIV cache: its time is printed separately). Reference in the same
 process: the skip-only policy (no retrains, no labels), the floor of the env's per-step
 cost. Goal: >= 500 steps/s. ``--window 300 --budget 10 --query-only`` measures the regime
 the learned agents train in (300-frame windows, no pseudo-labels, no CIV).
@@ -50,6 +51,9 @@ def main() -> None:
                    budget=args.budget, cross_validate=not args.query_only,
                    allow_pseudo_label=not args.query_only)
     print(f"make: {time.perf_counter() - start:.1f} s")
+    start = time.perf_counter()
+    env.unwrapped.precompute()
+    print(f"stream kernel rows: {time.perf_counter() - start:.1f} s")
     steps, seconds = run(env, "random", 0)
     print(f"warm-up episode: {steps} steps in {seconds:.1f} s ({steps / seconds:.0f} steps/s)")
     total_steps = total_seconds = 0.0

@@ -391,6 +391,12 @@ class StreamLabelingEnv(gym.Env):
             "pseudo_negatives_on_objects": self._negatives_on_objects,
         }
 
+    def precompute(self) -> StreamLabelingEnv:
+        """Compute the kernel rows of every stream frame now (~17 ms a frame, 1.2 MB each),
+        which episodes otherwise compute on a frame's first visit; returns ``self``."""
+        self._stream.precompute()
+        return self
+
     # --- views ------------------------------------------------------------------------
 
     def pool(self) -> StreamPool:
