@@ -66,6 +66,17 @@ def main() -> None:
     floor = steps / seconds
     print(f"random policy: {rate:.0f} steps/s over {args.episodes} episodes (goal 500); "
           f"skip-only {floor:.0f} steps/s (ratio {rate / floor:.2f})")
+    # where a step's time goes: a retrain pays the val mAP, every step a prediction
+    u = env.unwrapped
+    start = time.perf_counter()
+    for _ in range(3):
+        u.detector.evaluate(u._val)
+    val_ms = (time.perf_counter() - start) / 3 * 1e3
+    start = time.perf_counter()
+    for i in range(100):
+        u.detector.predict(u._stream, i)
+    print(f"val mAP ({len(u._val)} frames): {val_ms:.0f} ms per retrain; predict one frame: "
+          f"{(time.perf_counter() - start) * 10:.1f} ms")
 
 
 if __name__ == "__main__":
