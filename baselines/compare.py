@@ -68,8 +68,12 @@ def compare_table(rows: list[dict], budgets: Sequence[int], models: Sequence[str
                   n_heuristics: int = 3) -> str:
     """Markdown: per scenario with learned rows, the best ``n_heuristics`` AL policies (and
     the best stream-based one) and each learned agent, test mAP (×100) mean ± 95% CI per
-    budget over all their rows (seeds x trials), with n, training time and env steps."""
+    budget over all their rows (seeds x trials), with n, training time and env steps; then
+    each learned agent's paired difference to the best stream-based heuristic (row by row
+    against its episode of the same trial, budget: the same window and seed model)."""
     records = _run_records(models)
+    paired = ["", "| scenario | agent | vs | " + " | ".join(f"Δ budget {b}" for b in budgets)
+              + " |", "|---|---|---|" + "---|" * len(budgets)]
     lines = ["| scenario | agent | kind | " + " | ".join(f"budget {b}" for b in budgets)
              + " | n per budget | training time per seed | env steps per seed |",
              "|---|---|---|" + "---|" * len(budgets) + "---|---|---|"]
@@ -89,6 +93,13 @@ def compare_table(rows: list[dict], budgets: Sequence[int], models: Sequence[str
         stream = [n for n in ranked if n in STREAM_BASED][:1]
         heuristics = ranked[:n_heuristics] + [n for n in stream if n not in ranked[:n_heuristics]]
         learned = sorted({agent_group(r["policy"]) for r in mine if ":" in r["policy"]})
+        for name in learned if stream else ():
+            ref = {(r["trial"], r["budget"]): r["map_test"] for r in mine
+                   if r["policy"] == stream[0]}
+            cells = [_cell([r["map_test"] - ref[r["trial"], b] for r in mine
+                            if agent_group(r["policy"]) == name and r["budget"] == b
+                            and (r["trial"], b) in ref]) for b in budgets]
+            paired.append(f"| {scenario} | {name} | {stream[0]} | " + " | ".join(cells) + " |")
         for name in heuristics + learned:
             cells = [_cell(values(name, b)) for b in budgets]
             n = "/".join(str(len(values(name, b))) for b in budgets)
@@ -102,4 +113,6 @@ def compare_table(rows: list[dict], budgets: Sequence[int], models: Sequence[str
                         if runs else ("n/a", "n/a"))
             lines.append(f"| {scenario} | {name} | {kind} | " + " | ".join(cells)
                          + f" | {n} | {cost[0]} | {cost[1]} |")
+    if len(paired) > 3:
+        lines += paired
     return "\n".join(lines) + "\n" if scenarios else ""

@@ -43,13 +43,17 @@ def test_compare_table_ranks_heuristics_and_pools_seeds(tmp_path):
                 "algo": "maskable_ppo"}}))
     models = [tmp_path / f"b10_s{seed}.zip" for seed in range(2)]
     table = compare_table(rows, [10, 40], models, n_heuristics=2).splitlines()
-    body = [line.split(" | ")[1] for line in table[2:]]
+    body = [line.split(" | ")[1] for line in table[2:6]]
     # the two best, then the best stream-based one, then the learned agent
     assert body == ["k-means", "uniform-random", "adaptive-window", "maskable_ppo:b10"]
-    learned = table[-1]
+    learned = table[5]
     assert "| 50.0 ± 0.0 | 50.0 ± 0.0 | 4/4 | 1.5 min | 1,000 |" in learned
     mean, half = confidence_interval([80.0, 81.0, 82.0])
     assert f"{mean:.1f} ± {half:.1f}" in table[2]
+    # paired with the adaptive window's episode of the same trial: 50 - (75 + t)
+    mean, half = confidence_interval([-25.0, -26.0, -25.0, -26.0])
+    cell = f"{mean:.1f} ± {half:.1f}"
+    assert table[-1] == f"| w | maskable_ppo:b10 | adaptive-window | {cell} | {cell} |"
 
 
 def test_compare_table_is_empty_without_learned_rows():
