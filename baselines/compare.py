@@ -10,7 +10,6 @@ their run records (``<model>.json``, :func:`baselines.agents.train`).
 
 from __future__ import annotations
 
-import re
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -18,21 +17,12 @@ import numpy as np
 from scipy import stats
 
 from baselines.benchmark import AL_POLICIES, policy_name
-from baselines.evaluation import run_record
+from baselines.evaluation import agent_group, run_record
 
-__all__ = ["STREAM_BASED", "agent_group", "compare_table", "confidence_interval"]
+__all__ = ["STREAM_BASED", "compare_table", "confidence_interval"]
 
 STREAM_BASED = ("coin-flip", "fixed-window", "adaptive-window")
 """The AL policies that decide frame by frame (the others read the whole pool)."""
-
-SEED_SUFFIX = re.compile(r"[_-]s\d+$")
-
-
-def agent_group(policy: str) -> str:
-    """The agent a row's policy belongs to: ``maskable_ppo:b10_s3`` -> ``maskable_ppo:b10``
-    (paper policies are their own group)."""
-    return SEED_SUFFIX.sub("", policy) if ":" in policy else policy
-
 
 def confidence_interval(values: Sequence[float], level: float = 0.95) -> tuple[float, float]:
     """Mean and half-width of the Student-t interval of the mean (``nan`` below 2 values)."""

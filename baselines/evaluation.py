@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import time
 from pathlib import Path
 
@@ -10,7 +11,16 @@ import numpy as np
 
 from baselines.policies import Policy
 
-__all__ = ["SB3Agent", "run_episode", "run_record"]
+__all__ = ["SB3Agent", "agent_group", "run_episode", "run_record"]
+
+SEED_SUFFIX = re.compile(r"[_-]s\d+$")
+
+
+def agent_group(policy: str) -> str:
+    """The agent a row's policy belongs to: trained models named ``NAME_s<seed>`` are seeds
+    of one agent (``maskable_ppo:b10_s3`` -> ``maskable_ppo:b10``); paper policies are
+    their own group."""
+    return SEED_SUFFIX.sub("", policy) if ":" in policy else policy
 
 
 def run_record(model: str | Path) -> dict:

@@ -11,6 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from baselines.evaluation import agent_group  # noqa: E402
 from wsl_gym._io import atomic_write_bytes  # noqa: E402
 
 __all__ = ["plot_al", "plot_al_ss"]
@@ -53,7 +54,8 @@ def _plot(rows: list[dict], scenario: str, path: str | Path, suffix: str, title:
         if ss is not None:
             ax.axhline(ss, color="black", linestyle=":", label=f"{suffix.lstrip('+')} alone")
     curves = {name + suffix: colour for name, colour in COLOURS.items()}
-    if learned:
+    if learned:  # one curve per agent, its seeds pooled
+        rows = [{**r, "policy": agent_group(r["policy"])} for r in rows]
         agents = sorted({r["policy"] for r in rows
                          if r["scenario"] == scenario and ":" in r["policy"]})
         curves.update({name: LEARNED_COLOURS[k % len(LEARNED_COLOURS)]
@@ -83,8 +85,8 @@ def _plot(rows: list[dict], scenario: str, path: str | Path, suffix: str, title:
 
 
 def plot_al(rows: list[dict], scenario: str, path: str | Path) -> None:
-    """Fig. 3 in kind: the five AL policies (and any trained agents), test mAP vs budget,
-    std bands."""
+    """Fig. 3 in kind: the five AL policies (and any trained agents, seeds pooled), test mAP
+    vs budget, std bands."""
     _plot(rows, scenario, path, "", "AL policies", learned=True)
 
 

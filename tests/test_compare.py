@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from baselines.compare import agent_group, compare_table, confidence_interval
+from baselines.compare import compare_table, confidence_interval
+from baselines.evaluation import agent_group
 
 
 def test_confidence_interval_matches_the_t_table():
