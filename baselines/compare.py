@@ -24,6 +24,7 @@ __all__ = ["STREAM_BASED", "compare_table", "confidence_interval"]
 STREAM_BASED = ("coin-flip", "fixed-window", "adaptive-window")
 """The AL policies that decide frame by frame (the others read the whole pool)."""
 
+
 def confidence_interval(values: Sequence[float], level: float = 0.95) -> tuple[float, float]:
     """Mean and half-width of the Student-t interval of the mean (``nan`` below 2 values)."""
     v = np.asarray(values, dtype=np.float64)
@@ -83,9 +84,9 @@ def compare_table(rows: list[dict], budgets: Sequence[int], models: Sequence[str
         stream = [n for n in ranked if n in STREAM_BASED][:1]
         heuristics = ranked[:n_heuristics] + [n for n in stream if n not in ranked[:n_heuristics]]
         learned = sorted({agent_group(r["policy"]) for r in mine if ":" in r["policy"]})
+        ref = {(r["trial"], r["budget"]): r["map_test"] for r in mine
+               if stream and r["policy"] == stream[0]}
         for name in learned if stream else ():
-            ref = {(r["trial"], r["budget"]): r["map_test"] for r in mine
-                   if r["policy"] == stream[0]}
             cells = [_cell([r["map_test"] - ref[r["trial"], b] for r in mine
                             if agent_group(r["policy"]) == name and r["budget"] == b
                             and (r["trial"], b) in ref]) for b in budgets]

@@ -187,9 +187,8 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     policies = None if args.policies is None else [
         name.strip() for name in args.policies.split(",") if name.strip()]
-    settings = {} if args.window is None else {"window": args.window}
     rows = run_benchmark([scenario], args.trials, budgets, args.out, jobs=args.jobs,
-                         settings=settings, policies=policies)
+                         settings=_window_settings(args), policies=policies)
     print(table1(rows))
     files = ", ".join(sorted(p.name for p in args.out.iterdir() if p.suffix in (".json", ".csv",
                                                                                  ".md", ".png")))
@@ -230,9 +229,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from wsl_gym.envs.assets import resolve_scenario
 
     budgets = _budgets(args.budgets)
-    settings = {} if args.window is None else {"window": args.window}
     rows = run_benchmark([resolve_scenario(args.scenario)], args.trials, budgets, args.out,
-                         jobs=args.jobs, settings=settings, policies=[str(args.policy)])
+                         jobs=args.jobs, settings=_window_settings(args),
+                         policies=[str(args.policy)])
     print(table1(rows))
     name = policy_name(str(args.policy))
     print(f"{sum(r['policy'] == name for r in rows)} rows of {name} added to "
@@ -281,6 +280,11 @@ def _add_window_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--window", type=int, default=None,
                    help="frames per episode, its start drawn by the trial seed (default: the "
                    "whole stream)")
+
+
+def _window_settings(args: argparse.Namespace) -> dict:
+    """The env settings of ``--window`` (none for the whole stream)."""
+    return {} if args.window is None else {"window": args.window}
 
 
 def _add_env_arguments(p: argparse.ArgumentParser) -> None:
