@@ -124,7 +124,7 @@ def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequenc
                   policies: Sequence[str] | None = None, progress: bool = True) -> list[dict]:
     """Run every policy (or those named in ``policies``: paper policies or model paths) x
     budget x trial on each scenario; write the results into ``out``, beside the rows of
-    other scenarios and policies already there (the rows finished so far stay in
+    other (scenario, policy, budget, trial) keys already there (the rows finished so far stay in
     ``results.partial.json`` until the run ends, and a rerun with the same env
     ``settings`` does not run them again). ``settings`` go to the env."""
     settings = dict(settings or {})
@@ -151,7 +151,7 @@ def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequenc
     partial = Path(out) / "results.partial.json"
     finished = _resumed_rows(partial, settings, set(order))
     queue = [job for job in queue if _job_key(job) not in finished]
-    previous = _previous_rows(Path(out), {key[:2] for key in order})
+    previous = _previous_rows(Path(out), set(order))
     fresh = list(finished.values())
 
     def done(row: dict) -> None:  # finished rows survive an interrupted run
@@ -197,14 +197,13 @@ def _resumed_rows(partial: Path, settings: dict, wanted: set[tuple]) -> dict[tup
             if _row_key(r) in wanted and r.get("settings", {}) == settings}
 
 
-def _previous_rows(out: Path, replaced: set[tuple[str, str]]) -> list[dict]:
-    """Rows of an earlier run in ``out`` for other (scenario, policy) pairs (kept, so one
-    table covers both presets and the trained agents)."""
+def _previous_rows(out: Path, replaced: set[tuple]) -> list[dict]:
+    """Rows of an earlier run in ``out`` for other (scenario, policy, budget, trial) keys
+    (kept, so one table covers both presets, more budgets and the trained agents)."""
     path = out / "results.json"
     if not path.exists():
         return []
-    return [r for r in json.loads(path.read_text())["rows"]
-            if (r["scenario"], r["policy"]) not in replaced]
+    return [r for r in json.loads(path.read_text())["rows"] if _row_key(r) not in replaced]
 
 
 def write_results(rows: list[dict], out: str | Path, seconds: float) -> None:
@@ -215,7 +214,8 @@ def write_results(rows: list[dict], out: str | Path, seconds: float) -> None:
     atomic_write_json(out / "results.json", {"rows": rows, "seconds": seconds})
     fields = ["scenario", "policy", "budget", "trial", "map_val", "map_test",
               "queries_used", "pseudo_labeled", "pseudo_negatives",
-              "pseudo_negatives_on_objects", "return", "wall_seconds"]
+              "pseudo_negatives_on_objects", "pseudo_boxes", "pseudo_boxes_correct",
+              "pseudo_objects", "return", "wall_seconds"]
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore")
     writer.writeheader()
@@ -244,13 +244,25 @@ def _on_objects(rows: list[dict], scenario: str) -> str:
     return f"{on} of {total} ({100 * on / total:.0f}%)" if total else "n/a"
 
 
+def _precision(rows: list[dict], scenario: str, policy: str) -> str:
+    """Correct pseudo-label positives (IoU > 0.5 with a hidden object of their class) of
+    all of ``policy``'s positives (all trials; rows older than this diagnostic lack it)."""
+    picked = [r for r in rows if r["scenario"] == scenario and r["policy"] == policy
+              and "pseudo_boxes" in r]
+    total = sum(r["pseudo_boxes"] for r in picked)
+    return f"{100 * sum(r['pseudo_boxes_correct'] for r in picked) / total:.0f}%" \
+        if total else "n/a"
+
+
 def table1(rows: list[dict]) -> str:
     """The paper's Table I layout: test mAP (×100) of Supervised, SS baseline and SS
     positives-only, and the share of stream frames pseudo-labeled, mean ± std over trials;
-    also the share of the SS baseline's negatives that lie on a hidden object."""
+    also the precision of their positives and the share of the SS baseline's negatives
+    that lie on a hidden object."""
     lines = ["| scenario | Supervised | SS baseline | SS positives-only | SS frames (baseline / "
-             "positives-only) | SS baseline negatives on hidden objects |",
-             "|---|---|---|---|---|---|"]
+             "positives-only) | SS positives correct (baseline / positives-only) | "
+             "SS baseline negatives on hidden objects |",
+             "|---|---|---|---|---|---|---|"]
     for scenario in sorted({r["scenario"] for r in rows if r["policy"] in BUDGET_FREE}):
         def of(name, key, scenario=scenario):
             return [r[key] for r in rows if r["scenario"] == scenario and r["policy"] == name]
@@ -263,6 +275,8 @@ def table1(rows: list[dict]) -> str:
                      f"{_pm(of('ss-positives', 'map_test'))} | "
                      f"{_pm(frames['ss-baseline'], 100, '%')} / "
                      f"{_pm(frames['ss-positives'], 100, '%')} | "
+                     f"{_precision(rows, scenario, 'ss-baseline')} / "
+                     f"{_precision(rows, scenario, 'ss-positives')} | "
                      f"{_on_objects(rows, scenario)} |")
     table = "\n".join(lines) + "\n" if len(lines) > 2 else ""
     return table + _agents_table(rows)

@@ -89,10 +89,14 @@ def run_episode(policy: Policy, env, seed: int, options: dict | None = None) -> 
             skipped += 1
     return {
         "policy": policy.name, "seed": seed, "map_val": info["map_val"],
-        "map_test": info.get("map_test"), "queries_used": info["queries_used"],
+        "map_test": info.get("map_test"), "test_errors": info.get("test_errors"),
+        "queries_used": info["queries_used"],
         "pseudo_labeled": info["pseudo_labeled"], "return": total,
         "pseudo_negatives": info["pseudo_negatives"],
         "pseudo_negatives_on_objects": info["pseudo_negatives_on_objects"],
+        "pseudo_boxes": info["pseudo_boxes"],
+        "pseudo_boxes_correct": info["pseudo_boxes_correct"],
+        "pseudo_objects": info["pseudo_objects"],
         "queried_frames": queried, "pseudo_label_actions": len(pseudo),
         "frames": len(queried) + len(pseudo) + skipped,
         "wall_seconds": time.perf_counter() - start,

@@ -56,3 +56,14 @@ def test_an_interrupted_run_resumes_without_rerunning_finished_rows(tiny_feature
                          settings={"retrain_every": 30}, progress=False)
     (supervised,) = [r for r in rows if r["policy"] == "supervised"]
     assert supervised["map_test"] == first[0]["map_test"]
+
+
+def test_a_rerun_replaces_only_the_rows_it_runs(tmp_path):
+    """Rows of other budgets or trials of the same policy stay in results.json."""
+    from baselines.benchmark import _previous_rows
+
+    rows = [{"scenario": "w", "policy": "coin-flip", "budget": b, "trial": t}
+            for b in (5, 10) for t in (0, 1)]
+    (tmp_path / "results.json").write_text(json.dumps({"rows": rows}))
+    kept = _previous_rows(tmp_path, {("w", "coin-flip", 10, 0), ("w", "k-means", 5, 0)})
+    assert [(r["budget"], r["trial"]) for r in kept] == [(5, 0), (5, 1), (10, 1)]

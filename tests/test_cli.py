@@ -10,7 +10,7 @@ import pytest
 from wsl_gym.cli import build_parser, main
 
 SUBCOMMANDS = ["make-scenario", "show-scenario", "train-rpn", "prepare", "seed", "benchmark",
-               "train", "evaluate", "compare", "sweep", "demo"]
+               "train", "evaluate", "compare", "diagnose", "sweep", "demo"]
 
 
 def test_every_subcommand_is_listed():
@@ -72,4 +72,21 @@ def test_compare_writes_agents_md_and_refuses_results_without_agents(tmp_path, c
     table = (tmp_path / "agents.md").read_text()
     assert "| w | ppo:a | learned | 60.0 ± 0.0 |" in table
     assert main(["compare", "--results", str(tmp_path / "none")]) == 2
+    assert "none/results.json" in capsys.readouterr().err
+
+
+def test_diagnose_writes_diagnostics_md(tiny_features, tmp_path, capsys):
+    root = tiny_features[0].root
+    errors = {"correct": 1, "localisation": 0, "confusion": 0, "background": 1, "ignored": 0,
+              "n_boxes": 2}
+    rows = [{"scenario": root.name, "policy": "ss-baseline", "budget": 0, "trial": 0,
+             "map_test": 0.5, "test_errors": errors},
+            {"scenario": root.name, "policy": "k-means", "budget": 2, "trial": 0,
+             "map_test": 0.5, "queries_used": 2, "queried_frames": [3, 40]}]
+    (tmp_path / "results.json").write_text(json.dumps({"rows": rows}))
+    assert main(["diagnose", "--results", str(tmp_path), "--scenario", str(root)]) == 0
+    text = (tmp_path / "diagnostics.md").read_text()
+    assert "| tiny | ss-baseline | 0 | 1 | 50.0 | 50% |" in text
+    assert "| tiny | k-means | 2 | 2.0 |" in text
+    assert main(["diagnose", "--results", str(tmp_path / "none")]) == 2
     assert "none/results.json" in capsys.readouterr().err

@@ -217,3 +217,36 @@ def test_query_teaches_the_detector(root):
     assert info["map_val"] > env.unwrapped._seed_map_val
     assert total > 0
     assert isinstance(env.unwrapped, StreamLabelingEnv)
+
+
+def _iou(a, b):
+    """IoU of two xyxy boxes, VOC inclusive pixels (a naive reference)."""
+    w = min(a[2], b[2]) - max(a[0], b[0]) + 1
+    h = min(a[3], b[3]) - max(a[1], b[1]) + 1
+    inter = max(w, 0) * max(h, 0)
+    area = (a[2] - a[0] + 1) * (a[3] - a[1] + 1) + (b[2] - b[0] + 1) * (b[3] - b[1] + 1)
+    return inter / (area - inter)
+
+
+def test_pseudo_label_diagnostics_count_correct_boxes_and_objects(root):
+    """info's pseudo-label precision counts agree with a loop over the boxes each
+    pseudo-label added and the frames' hidden ground truth."""
+    env = make(root, cross_validate=False, score_threshold=-1.0, window=12)
+    base = env.unwrapped
+    env.reset(seed=0, options={"start": 0})
+    boxes = correct = objects = 0
+    terminated = False
+    while not terminated:
+        d, frame = base._detections, base._stream.frames[base._t]
+        keep = d.scores >= -1.0
+        _, _, terminated, _, info = env.step(Action.PSEUDO_LABEL)
+        if keep.any():
+            boxes += int(keep.sum())
+            objects += len(frame.boxes)
+            correct += sum(any(_iou(b, g) > 0.5 and c == k
+                               for g, k in zip(frame.boxes, frame.labels, strict=True))
+                           for b, c in zip(d.boxes[keep], d.labels[keep], strict=True))
+    assert boxes > 0 and 0 < correct < boxes
+    assert (info["pseudo_boxes"], info["pseudo_boxes_correct"], info["pseudo_objects"]) == (
+        boxes, correct, objects)
+    assert set(info["test_errors"]) >= {"correct", "background", "n_boxes"}

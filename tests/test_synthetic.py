@@ -111,6 +111,34 @@ def test_shift_parameter_moves_the_table_top_scale(tmp_path):
         get_preset("huge")
 
 
+def test_dwell_spread_changes_only_the_stream_layouts_lengths(tiny_dir, tmp_path):
+    """The robot lingers: unequal layout lengths, same total, same tables; other splits and
+    the default world's record (so older scenarios stay intact) unchanged."""
+    root = make_scenario(get_preset("tiny", dwell_spread=1.0), tmp_path / "dwell", seed=0,
+                         progress=False)
+    base, dwell = load_scenario(tiny_dir), load_scenario(root)
+
+    def layouts(s):
+        seqs = [f.sequence for f in s.stream]
+        return {q: (seqs.count(q), {int(c) for f in s.stream if f.sequence == q
+                                    for c in f.labels}) for q in dict.fromkeys(seqs)}
+
+    a, b = layouts(base), layouts(dwell)
+    assert list(a) == list(b) and len(dwell.stream) == len(base.stream)
+    assert len({n for n, _ in b.values()}) > 1 and all(n >= 2 for n, _ in b.values())
+    classes = [set(a[q][1]) >= set(b[q][1]) for q in a]  # short takes may lose objects
+    assert all(classes)
+    for split in ("labeled", "val", "test"):
+        assert [f.frame_id for f in getattr(base, split)] == [
+            f.frame_id for f in getattr(dwell, split)]
+        assert filecmp.cmp(getattr(base, split)[0].image_path,
+                           getattr(dwell, split)[0].image_path, shallow=False)
+    assert "dwell_spread" not in json.loads((tiny_dir / "scenario.json").read_text())[
+        "metadata"]["generator"]["config"]
+    with pytest.raises(ValueError, match="dwell_spread"):
+        get_preset("tiny", dwell_spread=-1.0)
+
+
 def test_pretraining_classes_are_disjoint_from_the_targets():
     targets, _ = world_classes(PRESETS["large-shift"])
     pretrain, _ = world_classes(PRESETS["pretrain"])

@@ -18,7 +18,8 @@ class ExpectedError(RuntimeError):
 def _cmd_make_scenario(args: argparse.Namespace) -> int:
     from wsl_gym.data.synthetic import get_preset, make_scenario
 
-    overrides = {} if args.shift is None else {"shift": args.shift}
+    overrides = {k: v for k, v in (("shift", args.shift), ("dwell_spread", args.dwell_spread))
+                 if v is not None}
     config = get_preset(args.preset, **overrides)
     start = time.perf_counter()
     root = make_scenario(config, args.out, seed=args.seed, n_jobs=args.jobs, force=args.force)
@@ -258,6 +259,31 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_diagnose(args: argparse.Namespace) -> int:
+    import json
+
+    from baselines.diagnostics import coverage_table, errors_table
+    from wsl_gym._io import atomic_write_bytes
+    from wsl_gym.data import load_scenario
+    from wsl_gym.envs.assets import resolve_scenario
+    from wsl_gym.features import load_features
+
+    results = args.results / "results.json"
+    if not results.exists():
+        raise FileNotFoundError(f"no benchmark results at {results}")
+    rows = json.loads(results.read_text())["rows"]
+    scenarios = {}
+    for name in args.scenario:
+        scenario = load_scenario(resolve_scenario(name))
+        scenarios[scenario.root.name] = (scenario, load_features(scenario)["stream"].image_features)
+    text = ("# Diagnostics\n\nTop test detections by kind and pseudo-label quality:\n\n"
+            + (errors_table(rows) or "(no rows with test_errors)\n")
+            + "\nWhat the queried frames cover:\n\n" + coverage_table(rows, scenarios))
+    atomic_write_bytes(args.results / "diagnostics.md", text.encode())
+    print(text + f"written to {args.results / 'diagnostics.md'}")
+    return 0
+
+
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from baselines.sweep import sweep
 
@@ -322,6 +348,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         help="domain shift in [0, 1] of the table-top splits (default: the preset's)",
+    )
+    p.add_argument(
+        "--dwell-spread",
+        type=float,
+        default=None,
+        help="σ >= 0: the stream's table-top layouts are filmed for unequal lengths "
+        "(shares exp(σ·z) of the same total; default 0, equal)",
     )
     p.add_argument("--jobs", type=int, default=jobs_default, help="worker processes")
     p.add_argument("--force", action="store_true", help="re-render even if intact")
@@ -455,6 +488,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--budgets", default="10,40", help="comma-separated budgets")
     p.add_argument("--heuristics", type=int, default=3, help="best heuristics listed")
     p.set_defaults(func=_cmd_compare)
+
+    p = sub.add_parser(
+        "diagnose",
+        help="why the policies score what they score (hidden ground truth, after the fact)",
+        description="From a benchmark folder's results.json, write diagnostics.md: per "
+        "policy the kinds of the final model's top test detections (correct, localisation, "
+        "confusion, background) and its pseudo-labels' precision and recall; per AL policy "
+        "and budget what the queried frames cover (classes, sequences, k-centre cost of the "
+        "image features) on each --scenario.",
+    )
+    p.add_argument("--results", type=Path, default=Path("results"), help="benchmark folder")
+    p.add_argument("--scenario", nargs="+", default=["large-shift"],
+                   help="the scenarios (preset names or dirs) of the rows to cover")
+    p.set_defaults(func=_cmd_diagnose)
 
     p = sub.add_parser(
         "sweep",

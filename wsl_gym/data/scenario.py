@@ -7,7 +7,7 @@ convention (width = x2 - x1 + 1): a box covering the whole W x H image is
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
@@ -125,7 +125,10 @@ class Scenario:
 
     def annotations(self, split: str) -> list[dict[str, np.ndarray]]:
         """Ground truth of a split in the format of `wsl_gym.metrics.evaluate_detections`."""
-        return [
-            {"boxes": f.boxes, "labels": f.labels, "difficult": f.difficult}
-            for f in self.splits[split]
-        ]
+        return frame_annotations(self.splits[split])
+
+
+def frame_annotations(frames: Sequence[Frame]) -> list[dict[str, np.ndarray]]:
+    """The ``boxes``, ``labels`` and ``difficult`` flags of each frame, in the format of
+    `wsl_gym.metrics.evaluate_detections`."""
+    return [{"boxes": f.boxes, "labels": f.labels, "difficult": f.difficult} for f in frames]

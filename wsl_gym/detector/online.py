@@ -54,6 +54,7 @@ import numpy as np
 import torch
 
 from wsl_gym.data.boxes import batched_nms, clip_boxes
+from wsl_gym.data.scenario import frame_annotations
 from wsl_gym.detector.bank import Detections, FeatureBasis, FrameBank, FrameExamples
 from wsl_gym.detector.falkon import (
     DEFAULT_JITTER,
@@ -432,16 +433,18 @@ class OnlineDetector:
             out.append(Detections(box[keep], sc[keep], lab[keep], r[keep]))
         return out
 
-    def evaluate(self, bank: FrameBank, use_07_metric: bool = True) -> DetectionMetrics:
-        """VOC mAP at IoU 0.5 of this detector on every frame of ``bank`` (scored in one
-        product over the whole split)."""
+    def predict_all(self, bank: FrameBank) -> list[Detections]:
+        """:meth:`predict` of every frame of ``bank``, scored in one product over the
+        whole split."""
         self._check_bank(bank)
         K = bank.precompute().kernel_rows_all()
         S = (K.reshape(-1, K.shape[2]) @ self._alpha32).reshape(*K.shape[:2], -1)
         counts = bank.features.num_proposals
         frames = range(len(bank))
-        dets = [d.as_dict() for d in self._detect_many(
-            bank, frames, [S[i, :int(counts[i])] for i in frames])]
-        gt = [{"boxes": f.boxes, "labels": f.labels, "difficult": f.difficult}
-              for f in bank.frames]
-        return evaluate_detections(dets, gt, use_07_metric=use_07_metric)
+        return self._detect_many(bank, frames, [S[i, :int(counts[i])] for i in frames])
+
+    def evaluate(self, bank: FrameBank, use_07_metric: bool = True) -> DetectionMetrics:
+        """VOC mAP at IoU 0.5 of this detector on every frame of ``bank``."""
+        dets = [d.as_dict() for d in self.predict_all(bank)]
+        return evaluate_detections(dets, frame_annotations(bank.frames),
+                                   use_07_metric=use_07_metric)

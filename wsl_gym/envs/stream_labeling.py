@@ -14,8 +14,10 @@ from gymnasium import spaces
 from wsl_gym.data.boxes import box_iou
 from wsl_gym.data.images import read_image
 from wsl_gym.data.inspect import draw_boxes
+from wsl_gym.data.scenario import frame_annotations
 from wsl_gym.detector.online import DETECTION_THRESHOLD, DetectorConfig
 from wsl_gym.envs.assets import load_assets
+from wsl_gym.metrics import evaluate_detections, top_detection_errors
 from wsl_gym.scoring.civ import CIVConfig, CrossImageValidator
 
 __all__ = ["Action", "StreamLabelingConfig", "StreamLabelingEnv", "StreamPool"]
@@ -172,11 +174,16 @@ class StreamLabelingEnv(gym.Env):
 
     **info** every step: ``frame_index``, ``map_val``, ``queries_used``, ``budget_left``,
     ``pseudo_labeled``, ``ap_gain`` (the mAP part of this step's reward, unscaled),
-    ``invalid_action``, ``civ_passed``, and two diagnostics an agent must not use (they
-    read the hidden ground truth): ``pseudo_negatives`` (background RoIs added as negatives
-    by pseudo-labels so far) and ``pseudo_negatives_on_objects`` (those with IoU >= 0.5
-    with a hidden object: the SS baseline's false negatives); at the end also ``map_test``
-    (unless ``report_test`` is off).
+    ``invalid_action``, ``civ_passed``, and diagnostics an agent must not use (they read
+    the hidden ground truth), all counted over the pseudo-labels so far:
+    ``pseudo_negatives`` (background RoIs added as negatives), ``pseudo_negatives_on_objects``
+    (those with IoU >= 0.5 with a hidden object: the SS baseline's false negatives),
+    ``pseudo_boxes`` (positives added), ``pseudo_boxes_correct`` (those with IoU > 0.5
+    with a hidden object of their class: precision = correct / boxes) and
+    ``pseudo_objects`` (the objects in the pseudo-labeled frames: recall = correct /
+    objects); at the end also ``map_test`` and ``test_errors`` (the kinds of the final
+    model's top test detections, :mod:`wsl_gym.metrics.errors`) unless ``report_test``
+    is off.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -257,6 +264,7 @@ class StreamLabelingEnv(gym.Env):
         self._queries = 0
         self._pseudo = 0
         self._negatives = self._negatives_on_objects = 0
+        self._pseudo_boxes = self._pseudo_boxes_correct = self._pseudo_objects = 0
         self._pending = False
         self._last_query = -1
         self._queried_features: list[np.ndarray] = []
@@ -337,7 +345,7 @@ class StreamLabelingEnv(gym.Env):
                 self.detector.add(examples, mode=self._episode.pseudo_label)
                 self._pseudo += 1
                 self._pending = True
-                self._count_negatives_on_objects(i)
+                self._count_pseudo_label_quality(i)
         self._last_action = int(action)
         self._t += 1
         terminated = self._t == len(self._frames)
@@ -352,16 +360,34 @@ class StreamLabelingEnv(gym.Env):
         if not terminated:
             self._observe()
         elif cfg.report_test:
-            info["map_test"] = self.detector.evaluate(self._test).map
+            info.update(self._test_report())
         return self._obs.copy(), float(reward), terminated, False, info
 
-    def _count_negatives_on_objects(self, i: int) -> None:
-        """Diagnostics (never observed): pseudo-label negatives lying on a hidden object
-        (IoU >= 0.5 with a ground-truth box of frame ``i``), the SS baseline's harm."""
-        added = self.detector.last_added_negatives_
+    def _test_report(self) -> dict:
+        """The final model's test mAP and the kinds of its top test detections
+        (:func:`wsl_gym.metrics.top_detection_errors`)."""
+        dets = [d.as_dict() for d in self.detector.predict_all(self._test)]
+        gt = frame_annotations(self._test.frames)
+        return {"map_test": evaluate_detections(dets, gt).map,
+                "test_errors": top_detection_errors(dets, gt)}
+
+    def _count_pseudo_label_quality(self, i: int) -> None:
+        """Diagnostics (never observed) of frame ``i``'s pseudo-label against its hidden
+        ground truth: positives on an object of their class (IoU > 0.5), the frame's
+        objects, and negatives lying on an object (IoU >= 0.5), the SS baseline's harm."""
         frame = self._stream.frames[i]
+        d = self._detections
+        confident = d.scores >= self.config.score_threshold
+        self._pseudo_boxes += int(confident.sum())
+        self._pseudo_objects += len(frame.boxes)
+        added = self.detector.last_added_negatives_
         self._negatives += len(added)
-        if len(added) and len(frame.boxes):
+        if not len(frame.boxes):
+            return
+        iou = box_iou(d.boxes[confident], frame.boxes)
+        same = d.labels[confident][:, None] == frame.labels[None, :]
+        self._pseudo_boxes_correct += int(((iou > 0.5) & same).any(1).sum())
+        if len(added):
             iou = box_iou(self._stream.proposals(i)[0][added], frame.boxes)
             self._negatives_on_objects += int((iou.max(1) >= 0.5).sum())
 
@@ -389,6 +415,9 @@ class StreamLabelingEnv(gym.Env):
             "civ_passed": bool(self._obs[5]),
             "pseudo_negatives": self._negatives,
             "pseudo_negatives_on_objects": self._negatives_on_objects,
+            "pseudo_boxes": self._pseudo_boxes,
+            "pseudo_boxes_correct": self._pseudo_boxes_correct,
+            "pseudo_objects": self._pseudo_objects,
         }
 
     def precompute(self) -> StreamLabelingEnv:
@@ -456,5 +485,6 @@ class StreamLabelingEnv(gym.Env):
 
 
 _EPISODE_KEYS = ("_episode", "_frames", "_t", "_map_val", "_queries", "_pseudo", "_negatives",
-                 "_negatives_on_objects", "_pending",
+                 "_negatives_on_objects", "_pseudo_boxes", "_pseudo_boxes_correct",
+                 "_pseudo_objects", "_pending",
                  "_last_query", "_queried_features", "_last_action", "_detections", "_obs")

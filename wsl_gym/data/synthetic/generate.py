@@ -54,6 +54,19 @@ class _Job:
     cloth: str
     transformation: str
     key: tuple[int, ...]  # seeds the sequence's generator
+    frames: int  # kept frames
+
+
+def _dwell(part: TabletopPart, spread: float, rng: np.random.Generator) -> np.ndarray:
+    """Kept frames of each layout of ``part``: ``part.frames`` each when ``spread`` is 0,
+    else shares proportional to exp(spread·z) of the same total (at least 2 each)."""
+    total = part.layouts * part.frames
+    if spread == 0 or part.layouts < 2:
+        return np.full(part.layouts, part.frames)
+    w = np.exp(spread * rng.standard_normal(part.layouts))
+    lengths = np.maximum(2, np.floor(total * w / w.sum())).astype(int)
+    lengths[np.argmax(lengths)] += total - lengths.sum()  # the rounding, on the longest
+    return lengths
 
 
 def _plan(config: WorldConfig, seed: int) -> list[_Job]:
@@ -80,9 +93,12 @@ def _plan(config: WorldConfig, seed: int) -> list[_Job]:
                                 "",
                                 tr,
                                 (seed, split_index, part_index, label, k),
+                                part.frames,
                             )
                         )
                 continue
+            lengths = _dwell(part, config.dwell_spread if split == "stream" else 0.0,
+                             np.random.default_rng([seed, split_index, part_index, 20_000]))
             for k in range(part.layouts):
                 n = int(rng.integers(config.objects_per_table[0], config.objects_per_table[1] + 1))
                 n = min(n, config.n_classes)
@@ -111,6 +127,7 @@ def _plan(config: WorldConfig, seed: int) -> list[_Job]:
                         cloth,
                         "",
                         (seed, split_index, part_index, 1000 + k),
+                        int(lengths[k]),
                     )
                 )
         if spec.shuffle:
@@ -131,7 +148,7 @@ def _render(args: tuple[WorldConfig, _Job]) -> list[RenderedFrame]:
             classes,
             job.label,
             job.transformation,
-            part.frames,
+            job.frames,
             part.frame_step,
             config.width,
             config.height,
@@ -146,7 +163,7 @@ def _render(args: tuple[WorldConfig, _Job]) -> list[RenderedFrame]:
         list(job.table),
         [distractors[i] for i in job.distractors],
         job.cloth,
-        part.frames,
+        job.frames,
         part.frame_step,
         config.width,
         config.height,
@@ -165,15 +182,22 @@ def _worker_context() -> multiprocessing.context.BaseContext:
     return multiprocessing.get_context("spawn" if "torch" in sys.modules else "fork")
 
 
+_LATER_FIELDS = {"dwell_spread": 0.0}
+"""Config fields added after version 1, left out of the record at these defaults (so the
+scenarios written before them stay intact)."""
+
+
 def _generator_record(config: WorldConfig, seed: int) -> dict:
     """What identifies a generated scenario: version, preset, seed and the full config."""
+    fields = {k: v for k, v in asdict(config).items()
+              if k not in _LATER_FIELDS or v != _LATER_FIELDS[k]}
     return json.loads(
         json.dumps(
             {
                 "version": GENERATOR_VERSION,
                 "preset": config.name,
                 "seed": seed,
-                "config": asdict(config),
+                "config": fields,
             }
         )
     )

@@ -65,6 +65,9 @@ class WorldConfig:
     Sizes are object heights as fractions of the image height. ``class_seed`` fixes the
     objects themselves, so scenarios made with other seeds show the same objects in new
     scenes. ``class_set`` is ``"target"`` or ``"pretrain"`` (the RPN's disjoint classes).
+    ``dwell_spread`` (σ >= 0) makes the robot linger: each table-top layout of the
+    stream is filmed for a share of the part's frames proportional to exp(σ·z), z ~ N(0, 1)
+    (same total; 0: every layout for ``frames``); the layouts themselves do not change.
     """
 
     name: str
@@ -88,6 +91,7 @@ class WorldConfig:
         default_factory=lambda: Light((0.25, 0.8, 0.55), 0.3, (0.93, 1.0, 1.1))
     )
     noise: float = 0.012
+    dwell_spread: float = 0.0
 
     def __post_init__(self) -> None:
         if sorted(self.splits) != sorted(SPLITS):
@@ -96,6 +100,9 @@ class WorldConfig:
             )
         if not 0.0 <= self.shift <= 1.0:
             raise ValueError(f"config {self.name!r}: shift must be in [0, 1], got {self.shift}")
+        if self.dwell_spread < 0:
+            raise ValueError(f"config {self.name!r}: dwell_spread must be >= 0, got "
+                             f"{self.dwell_spread}")
         if self.class_set not in ("target", "pretrain"):
             raise ValueError(f"config {self.name!r}: unknown class_set {self.class_set!r}")
 

@@ -1,0 +1,104 @@
+"""Why a policy scores what it scores: diagnostics of benchmark rows, read from the hidden
+ground truth after the fact (no agent sees them).
+
+- :func:`errors_table`: per policy, the kinds of the final model's top test detections
+  (:mod:`wsl_gym.metrics.errors`) and the precision / recall of its pseudo-labels.
+- :func:`coverage_table`: what an AL row's ``queried_frames`` cover: the classes with a
+  non-difficult object in them, the stream sequences they come from, and the k-centre cost
+  of the image-level features (the mean Euclidean distance from each stream frame to its
+  nearest queried frame, the quantity k-means spreads its picks to lower).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from baselines.benchmark import AL_POLICIES
+from wsl_gym.data import Scenario
+
+__all__ = ["coverage_table", "errors_table", "query_coverage"]
+
+ERROR_KINDS = ("correct", "localisation", "confusion", "background")
+
+
+def query_coverage(scenario: Scenario, image_features: np.ndarray,
+                   frames: Sequence[int]) -> dict[str, float]:
+    """``classes``, ``sequences`` and ``feature_cost`` of stream ``frames`` (indices)."""
+    stream = scenario.stream
+    if len(image_features) != len(stream):
+        raise ValueError(f"{len(image_features)} image features for {len(stream)} stream "
+                         f"frames of {scenario.root}")
+    bad = [i for i in frames if not 0 <= i < len(stream)]
+    if bad:
+        raise IndexError(f"stream frames {bad[:5]} outside 0..{len(stream) - 1} of "
+                         f"{scenario.root}")
+    classes = {int(c) for i in frames
+               for c, hard in zip(stream[i].labels, stream[i].difficult, strict=True)
+               if not hard}
+    cost = float("nan")
+    if len(frames):
+        X = np.asarray(image_features, dtype=np.float64)
+        Q = X[list(frames)]
+        d2 = (X * X).sum(1)[:, None] - 2 * X @ Q.T + (Q * Q).sum(1)[None]
+        cost = float(np.sqrt(np.maximum(d2.min(1), 0)).mean())
+    return {"classes": len(classes), "sequences": len({stream[i].sequence for i in frames}),
+            "feature_cost": cost}
+
+
+def coverage_table(rows: Sequence[dict], scenarios: dict[str, tuple[Scenario, np.ndarray]]
+                   ) -> str:
+    """Markdown: per scenario, AL policy and budget, the mean over trials of the queried
+    frames' coverage beside the test mAP (×100). ``scenarios`` maps a row's scenario name
+    to the scenario and its stream image features."""
+    lines = ["| scenario | AL policy | budget | queries | classes covered | sequences "
+             "covered | feature cost | test mAP |", "|---|---|---|---|---|---|---|---|"]
+    for name, (scenario, features) in scenarios.items():
+        n_classes = len(scenario.class_names)
+        n_sequences = len({f.sequence for f in scenario.stream})
+        for policy in AL_POLICIES:
+            picked = [r for r in rows if r["scenario"] == name and r["policy"] == policy]
+            for budget in sorted({r["budget"] for r in picked}):
+                runs = [r for r in picked if r["budget"] == budget]
+                cov = [query_coverage(scenario, features, r["queried_frames"]) for r in runs]
+                mean = {k: np.mean([c[k] for c in cov]) for k in cov[0]}
+                lines.append(
+                    f"| {name} | {policy} | {budget} | "
+                    f"{np.mean([r['queries_used'] for r in runs]):.1f} | "
+                    f"{mean['classes']:.1f} of {n_classes} | "
+                    f"{mean['sequences']:.1f} of {n_sequences} | {mean['feature_cost']:.2f} | "
+                    f"{100 * np.mean([r['map_test'] for r in runs]):.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def errors_table(rows: Sequence[dict]) -> str:
+    """Markdown: per scenario, policy and budget with ``test_errors`` in its rows, the test
+    mAP (×100), the share of each kind among the top detections and the pseudo-labels'
+    precision and recall, means over trials ("-" without pseudo-labels)."""
+    lines = ["| scenario | policy | budget | trials | test mAP | " + " | ".join(ERROR_KINDS)
+             + " | pseudo-label precision | pseudo-label recall |",
+             "|---|---|---|---|---|" + "---|" * len(ERROR_KINDS) + "---|---|"]
+    keys = sorted({(r["scenario"], r["policy"], r["budget"]) for r in rows
+                   if r.get("test_errors")}, key=lambda k: (k[0], _order(k[1]), k[2]))
+    for scenario, policy, budget in keys:
+        runs = [r for r in rows if (r["scenario"], r["policy"], r["budget"]) ==
+                (scenario, policy, budget) and r.get("test_errors")]
+        share = {k: np.mean([r["test_errors"][k] / r["test_errors"]["n_boxes"] for r in runs])
+                 for k in ERROR_KINDS}
+        kinds = [f"{100 * share[k]:.0f}%" for k in ERROR_KINDS]
+        boxes = sum(r.get("pseudo_boxes", 0) for r in runs)
+        correct = sum(r.get("pseudo_boxes_correct", 0) for r in runs)
+        objects = sum(r.get("pseudo_objects", 0) for r in runs)
+        precision = f"{100 * correct / boxes:.0f}%" if boxes else "-"
+        recall = f"{100 * correct / objects:.0f}%" if objects else "-"
+        lines.append(f"| {scenario} | {policy} | {budget} | {len(runs)} | "
+                     f"{100 * np.mean([r['map_test'] for r in runs]):.1f} | "
+                     + " | ".join(kinds) + f" | {precision} | {recall} |")
+    return "\n".join(lines) + "\n" if len(lines) > 2 else ""
+
+
+def _order(policy: str) -> int:
+    """Table order: the budget-free policies, the AL ones, then the rest."""
+    names = ["supervised", "ss-baseline", "ss-positives", *AL_POLICIES]
+    return names.index(policy) if policy in names else len(names)

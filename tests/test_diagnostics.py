@@ -1,0 +1,61 @@
+"""Diagnostics of benchmark rows: query coverage and the error-kinds table."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from baselines.diagnostics import coverage_table, errors_table, query_coverage
+
+
+def test_query_coverage_against_a_loop(tiny):
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(len(tiny.stream), 5))
+    frames = [0, 7, 33, 59]
+    cov = query_coverage(tiny, X, frames)
+    classes = set()
+    for i in frames:
+        f = tiny.stream[i]
+        classes |= {int(c) for c, d in zip(f.labels, f.difficult, strict=True) if not d}
+    cost = np.mean([min(np.linalg.norm(x - X[j]) for j in frames) for x in X])
+    assert cov["classes"] == len(classes)
+    assert cov["sequences"] == len({tiny.stream[i].sequence for i in frames})
+    assert cov["feature_cost"] == pytest.approx(cost)
+    assert query_coverage(tiny, X, list(range(len(X))))["feature_cost"] == pytest.approx(0,
+                                                                                         abs=1e-6)
+
+
+def test_query_coverage_refuses_bad_input(tiny):
+    X = np.zeros((len(tiny.stream), 3))
+    with pytest.raises(IndexError, match="outside"):
+        query_coverage(tiny, X, [len(tiny.stream)])
+    with pytest.raises(ValueError, match="image features"):
+        query_coverage(tiny, X[:-1], [0])
+
+
+def _row(policy, budget, trial, map_test, errors=None, **extra):
+    return {"scenario": "tiny", "policy": policy, "budget": budget, "trial": trial,
+            "map_test": map_test, "queries_used": budget, "queried_frames": [0, 20][:budget],
+            "test_errors": errors, **extra}
+
+
+def test_tables_average_over_trials(tiny):
+    e1 = {"correct": 5, "localisation": 1, "confusion": 2, "background": 2, "ignored": 0,
+          "n_boxes": 10}
+    e2 = {"correct": 3, "localisation": 3, "confusion": 0, "background": 4, "ignored": 0,
+          "n_boxes": 10}
+    rows = [_row("ss-positives", 0, 0, 0.5, e1, pseudo_boxes=8, pseudo_boxes_correct=6,
+                 pseudo_objects=12),
+            _row("ss-positives", 0, 1, 0.7, e2, pseudo_boxes=2, pseudo_boxes_correct=2,
+                 pseudo_objects=8),
+            _row("supervised", 0, 0, 0.4, e1),
+            _row("k-means", 2, 0, 0.1), _row("k-means", 2, 1, 0.3)]
+    table = errors_table(rows)
+    lines = table.splitlines()
+    assert lines[2].startswith("| tiny | supervised | 0 | 1 | 40.0 | 50% | 10% | 20% | 20% | - |")
+    assert lines[3] == ("| tiny | ss-positives | 0 | 2 | 60.0 | 40% | 20% | 10% | 30% | 80% "
+                        "| 40% |")
+    assert len(lines) == 4  # k-means rows hold no errors
+    cov = coverage_table(rows, {"tiny": (tiny, np.zeros((len(tiny.stream), 2)))})
+    assert "| tiny | k-means | 2 | 2.0 |" in cov and cov.rstrip().endswith("| 20.0 |")
+    assert errors_table(rows[3:]) == ""
