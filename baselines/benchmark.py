@@ -149,14 +149,14 @@ def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequenc
     start = time.perf_counter()
     order = {_job_key(job): k for k, job in enumerate(queue)}
     partial = Path(out) / "results.partial.json"
-    finished = _resumed_rows(partial, settings, set(order))
+    finished, interrupted = _partial_rows(partial, settings, set(order))
     queue = [job for job in queue if _job_key(job) not in finished]
-    previous = _previous_rows(Path(out), set(order))
+    previous = _previous_rows(Path(out), set(order) | {_row_key(r) for r in interrupted})
     fresh = list(finished.values())
 
     def done(row: dict) -> None:  # finished rows survive an interrupted run
         fresh.append(row)
-        atomic_write_json(partial, {"rows": previous + fresh})
+        atomic_write_json(partial, {"rows": interrupted + fresh})
         bar.update()
 
     with progress_bar(len(queue), "benchmark", enabled=progress) as bar:
@@ -171,7 +171,7 @@ def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequenc
                 for future in as_completed([pool.submit(_episode, job) for job in queue]):
                     done(future.result())
     fresh.sort(key=lambda row: order[_row_key(row)])
-    rows = previous + fresh
+    rows = previous + interrupted + fresh
     write_results(rows, out, time.perf_counter() - start)
     partial.unlink(missing_ok=True)
     return rows
@@ -186,15 +186,17 @@ def _row_key(row: dict) -> tuple:
     return row["scenario"], row["policy"], row["budget"], row["trial"]
 
 
-def _resumed_rows(partial: Path, settings: dict, wanted: set[tuple]) -> dict[tuple, dict]:
-    """Rows an interrupted run with the same env settings left in ``partial`` for the jobs
-    of this one: they are not run again."""
+def _partial_rows(partial: Path, settings: dict, wanted: set[tuple]
+                  ) -> tuple[dict[tuple, dict], list[dict]]:
+    """The rows an interrupted run left in ``partial``: those of this run's jobs with the
+    same env settings (not run again), and those of other jobs (kept in the results)."""
     if not partial.exists():
-        return {}
+        return {}, []
     rows = json.loads(partial.read_text())["rows"]
     settings = json.loads(json.dumps(settings))  # as the rows hold them (tuples are lists)
-    return {_row_key(r): r for r in rows
-            if _row_key(r) in wanted and r.get("settings", {}) == settings}
+    finished = {_row_key(r): r for r in rows
+                if _row_key(r) in wanted and r.get("settings", {}) == settings}
+    return finished, [r for r in rows if _row_key(r) not in wanted]
 
 
 def _previous_rows(out: Path, replaced: set[tuple]) -> list[dict]:

@@ -67,3 +67,20 @@ def test_a_rerun_replaces_only_the_rows_it_runs(tmp_path):
     (tmp_path / "results.json").write_text(json.dumps({"rows": rows}))
     kept = _previous_rows(tmp_path, {("w", "coin-flip", 10, 0), ("w", "k-means", 5, 0)})
     assert [(r["budget"], r["trial"]) for r in kept] == [(5, 0), (5, 1), (10, 1)]
+
+
+def test_rows_of_an_interrupted_run_are_kept_and_old_results_never_resumed(tiny_features,
+                                                                           tmp_path):
+    """A partial file's rows of other jobs survive the next run; a results.json row of a
+    job that runs is recomputed (only an interrupted run's rows are resumed)."""
+    root = tiny_features[0].root
+    first = run_benchmark([root], 1, [2], tmp_path, jobs=1, policies=["supervised"],
+                          progress=False)
+    stale = {**first[0], "map_test": -1.0}
+    (tmp_path / "results.json").write_text(json.dumps({"rows": [stale]}))
+    other = {**first[0], "policy": "coin-flip", "budget": 9, "map_test": -2.0}
+    (tmp_path / "results.partial.json").write_text(json.dumps({"rows": [other]}))
+    rows = run_benchmark([root], 1, [2], tmp_path, jobs=1, policies=["supervised"],
+                         progress=False)
+    assert sorted((r["policy"], r["map_test"]) for r in rows) == [
+        ("coin-flip", -2.0), ("supervised", first[0]["map_test"])]
