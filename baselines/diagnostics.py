@@ -50,11 +50,28 @@ def query_coverage(scenario: Scenario, image_features: np.ndarray,
 def coverage_table(rows: Sequence[dict], scenarios: dict[str, tuple[Scenario, np.ndarray]]
                    ) -> str:
     """Markdown: per scenario, AL policy and budget, the mean over trials of the queried
-    frames' coverage beside the test mAP (×100). ``scenarios`` maps a row's scenario name
-    to the scenario and its stream image features."""
+    frames' coverage beside the test mAP (×100); then per scenario and budget the Spearman
+    correlation over the AL rows of test mAP with each coverage figure (the feature cost
+    negated: lower is better covered). ``scenarios`` maps a row's scenario name to the
+    scenario and its stream image features."""
+    from scipy.stats import spearmanr
+
     lines = ["| scenario | AL policy | budget | queries | classes covered | sequences "
              "covered | feature cost | test mAP |", "|---|---|---|---|---|---|---|---|"]
+    corr = ["", "| scenario | budget | AL rows | ρ(mAP, classes) | ρ(mAP, sequences) | "
+            "ρ(mAP, −feature cost) |", "|---|---|---|---|---|---|"]
     for name, (scenario, features) in scenarios.items():
+        al = [r for r in rows if r["scenario"] == name and r["policy"] in AL_POLICIES]
+        for budget in sorted({r["budget"] for r in al}):
+            runs = [r for r in al if r["budget"] == budget]
+            cov = [query_coverage(scenario, features, r["queried_frames"]) for r in runs]
+            m = [r["map_test"] for r in runs]
+            cells = []
+            for k, sign in (("classes", 1), ("sequences", 1), ("feature_cost", -1)):
+                x = [sign * c[k] for c in cov]
+                varied = len(set(x)) > 1 and len(set(m)) > 1
+                cells.append(f"{spearmanr(m, x)[0]:.2f}" if varied else "-")  # ρ undefined
+            corr.append(f"| {name} | {budget} | {len(runs)} | " + " | ".join(cells) + " |")
         n_classes = len(scenario.class_names)
         n_sequences = len({f.sequence for f in scenario.stream})
         for policy in AL_POLICIES:
@@ -69,7 +86,7 @@ def coverage_table(rows: Sequence[dict], scenarios: dict[str, tuple[Scenario, np
                     f"{mean['classes']:.1f} of {n_classes} | "
                     f"{mean['sequences']:.1f} of {n_sequences} | {mean['feature_cost']:.2f} | "
                     f"{100 * np.mean([r['map_test'] for r in runs]):.1f} |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + corr) + "\n"
 
 
 def errors_table(rows: Sequence[dict]) -> str:

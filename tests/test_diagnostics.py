@@ -57,5 +57,7 @@ def test_tables_average_over_trials(tiny):
                         "| 40% |")
     assert len(lines) == 4  # k-means rows hold no errors
     cov = coverage_table(rows, {"tiny": (tiny, np.zeros((len(tiny.stream), 2)))})
-    assert "| tiny | k-means | 2 | 2.0 |" in cov and cov.rstrip().endswith("| 20.0 |")
+    (line,) = [x for x in cov.splitlines() if x.startswith("| tiny | k-means | 2 | 2.0 |")]
+    assert line.endswith("| 20.0 |")
+    assert "| tiny | 2 | 2 | - | - | - |" in cov  # same frames, so no correlation
     assert errors_table(rows[3:]) == ""
