@@ -94,8 +94,9 @@ def errors_table(rows: Sequence[dict]) -> str:
     mAP (×100), the share of each kind among the top detections and the pseudo-labels'
     precision and recall, means over trials ("-" without pseudo-labels)."""
     lines = ["| scenario | policy | budget | trials | test mAP | " + " | ".join(ERROR_KINDS)
-             + " | pseudo-label precision | pseudo-label recall |",
-             "|---|---|---|---|---|" + "---|" * len(ERROR_KINDS) + "---|---|"]
+             + " | pseudo-label precision | pseudo-label recall | pseudo-label negatives on / "
+             "near objects |",
+             "|---|---|---|---|---|" + "---|" * len(ERROR_KINDS) + "---|---|---|"]
     keys = sorted({(r["scenario"], r["policy"], r["budget"]) for r in rows
                    if r.get("test_errors")}, key=lambda k: (k[0], _order(k[1]), k[2]))
     for scenario, policy, budget in keys:
@@ -111,8 +112,20 @@ def errors_table(rows: Sequence[dict]) -> str:
         recall = f"{100 * correct / objects:.0f}%" if objects else "-"
         lines.append(f"| {scenario} | {policy} | {budget} | {len(runs)} | "
                      f"{100 * np.mean([r['map_test'] for r in runs]):.1f} | "
-                     + " | ".join(kinds) + f" | {precision} | {recall} |")
+                     + " | ".join(kinds) + f" | {precision} | {recall} | "
+                     f"{_negatives(runs)} |")
     return "\n".join(lines) + "\n" if len(lines) > 2 else ""
+
+
+def _negatives(runs: Sequence[dict]) -> str:
+    """Shares of the pseudo-label negatives on a hidden object (IoU >= 0.5) and on part of
+    one (0.1 <= IoU < 0.5), of all of them ("-" without negatives or the diagnostic)."""
+    total = sum(r.get("pseudo_negatives", 0) for r in runs)
+    if not total or any("pseudo_negatives_near_objects" not in r for r in runs):
+        return "-"
+    on = sum(r["pseudo_negatives_on_objects"] for r in runs)
+    near = sum(r["pseudo_negatives_near_objects"] for r in runs)
+    return f"{100 * on / total:.0f}% / {100 * near / total:.0f}% of {total}"
 
 
 def _order(policy: str) -> int:

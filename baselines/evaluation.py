@@ -94,6 +94,7 @@ def run_episode(policy: Policy, env, seed: int, options: dict | None = None) -> 
         "pseudo_labeled": info["pseudo_labeled"], "return": total,
         "pseudo_negatives": info["pseudo_negatives"],
         "pseudo_negatives_on_objects": info["pseudo_negatives_on_objects"],
+        "pseudo_negatives_near_objects": info["pseudo_negatives_near_objects"],
         "pseudo_boxes": info["pseudo_boxes"],
         "pseudo_boxes_correct": info["pseudo_boxes_correct"],
         "pseudo_objects": info["pseudo_objects"],

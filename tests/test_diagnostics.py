@@ -44,7 +44,9 @@ def test_tables_average_over_trials(tiny):
           "n_boxes": 10}
     e2 = {"correct": 3, "localisation": 3, "confusion": 0, "background": 4, "ignored": 0,
           "n_boxes": 10}
-    rows = [_row("ss-positives", 0, 0, 0.5, e1, pseudo_boxes=8, pseudo_boxes_correct=6,
+    rows = [_row("ss-baseline", 0, 0, 0.5, e1, pseudo_negatives=20,
+                 pseudo_negatives_on_objects=2, pseudo_negatives_near_objects=5),
+            _row("ss-positives", 0, 0, 0.5, e1, pseudo_boxes=8, pseudo_boxes_correct=6,
                  pseudo_objects=12),
             _row("ss-positives", 0, 1, 0.7, e2, pseudo_boxes=2, pseudo_boxes_correct=2,
                  pseudo_objects=8),
@@ -53,11 +55,12 @@ def test_tables_average_over_trials(tiny):
     table = errors_table(rows)
     lines = table.splitlines()
     assert lines[2].startswith("| tiny | supervised | 0 | 1 | 40.0 | 50% | 10% | 20% | 20% | - |")
-    assert lines[3] == ("| tiny | ss-positives | 0 | 2 | 60.0 | 40% | 20% | 10% | 30% | 80% "
-                        "| 40% |")
-    assert len(lines) == 4  # k-means rows hold no errors
+    assert lines[3].endswith("| - | - | 10% / 25% of 20 |")  # ss-baseline's negatives
+    assert lines[4] == ("| tiny | ss-positives | 0 | 2 | 60.0 | 40% | 20% | 10% | 30% | 80% "
+                        "| 40% | - |")
+    assert len(lines) == 5  # k-means rows hold no errors
     cov = coverage_table(rows, {"tiny": (tiny, np.zeros((len(tiny.stream), 2)))})
     (line,) = [x for x in cov.splitlines() if x.startswith("| tiny | k-means | 2 | 2.0 |")]
     assert line.endswith("| 20.0 |")
     assert "| tiny | 2 | 2 | - | - | - |" in cov  # same frames, so no correlation
-    assert errors_table(rows[3:]) == ""
+    assert errors_table(rows[4:]) == ""

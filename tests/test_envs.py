@@ -250,3 +250,26 @@ def test_pseudo_label_diagnostics_count_correct_boxes_and_objects(root):
     assert (info["pseudo_boxes"], info["pseudo_boxes_correct"], info["pseudo_objects"]) == (
         boxes, correct, objects)
     assert set(info["test_errors"]) >= {"correct", "background", "n_boxes"}
+
+
+def test_pseudo_label_negatives_on_and_near_objects_against_a_loop(root):
+    env = make(root, cross_validate=False, score_threshold=-1.0, window=12, pseudo_label="all")
+    base = env.unwrapped
+    env.reset(seed=0, options={"start": 0})
+    on = near = total = labeled = 0
+    terminated = False
+    while not terminated:
+        i = int(base._frames[base._t])
+        _, _, terminated, _, info = env.step(Action.PSEUDO_LABEL)
+        if info["pseudo_labeled"] == labeled:  # nothing confident: nothing added
+            continue
+        labeled = info["pseudo_labeled"]
+        frame, added = base._stream.frames[i], base.detector.last_added_negatives_
+        for roi in added:
+            best = max((_iou(base._stream.proposals(i)[0][roi], g) for g in frame.boxes),
+                       default=0.0)
+            on, near = on + (best >= 0.5), near + (0.1 <= best < 0.5)
+        total += len(added)
+    assert total > 0 and near > 0
+    assert (info["pseudo_negatives"], info["pseudo_negatives_on_objects"],
+            info["pseudo_negatives_near_objects"]) == (total, on, near)

@@ -178,6 +178,7 @@ class StreamLabelingEnv(gym.Env):
     the hidden ground truth), all counted over the pseudo-labels so far:
     ``pseudo_negatives`` (background RoIs added as negatives), ``pseudo_negatives_on_objects``
     (those with IoU >= 0.5 with a hidden object: the SS baseline's false negatives),
+    ``pseudo_negatives_near_objects`` (those on part of one, 0.1 <= IoU < 0.5),
     ``pseudo_boxes`` (positives added), ``pseudo_boxes_correct`` (those with IoU > 0.5
     with a hidden object of their class: precision = correct / boxes) and
     ``pseudo_objects`` (the objects in the pseudo-labeled frames: recall = correct /
@@ -263,7 +264,7 @@ class StreamLabelingEnv(gym.Env):
         self._map_val = self._seed_map_val
         self._queries = 0
         self._pseudo = 0
-        self._negatives = self._negatives_on_objects = 0
+        self._negatives = self._negatives_on_objects = self._negatives_near_objects = 0
         self._pseudo_boxes = self._pseudo_boxes_correct = self._pseudo_objects = 0
         self._pending = False
         self._last_query = -1
@@ -374,7 +375,8 @@ class StreamLabelingEnv(gym.Env):
     def _count_pseudo_label_quality(self, i: int) -> None:
         """Diagnostics (never observed) of frame ``i``'s pseudo-label against its hidden
         ground truth: positives on an object of their class (IoU > 0.5), the frame's
-        objects, and negatives lying on an object (IoU >= 0.5), the SS baseline's harm."""
+        objects, and negatives lying on an object (IoU >= 0.5), the SS baseline's harm, or on
+        part of one (0.1 <= IoU < 0.5)."""
         frame = self._stream.frames[i]
         d = self._detections
         confident = d.scores >= self.config.score_threshold
@@ -388,8 +390,9 @@ class StreamLabelingEnv(gym.Env):
         same = d.labels[confident][:, None] == frame.labels[None, :]
         self._pseudo_boxes_correct += int(((iou > 0.5) & same).any(1).sum())
         if len(added):
-            iou = box_iou(self._stream.proposals(i)[0][added], frame.boxes)
-            self._negatives_on_objects += int((iou.max(1) >= 0.5).sum())
+            iou = box_iou(self._stream.proposals(i)[0][added], frame.boxes).max(1)
+            self._negatives_on_objects += int((iou >= 0.5).sum())
+            self._negatives_near_objects += int(((iou >= 0.1) & (iou < 0.5)).sum())
 
     def _check_action(self, action) -> Action:
         a = np.asarray(action)
@@ -415,6 +418,7 @@ class StreamLabelingEnv(gym.Env):
             "civ_passed": bool(self._obs[5]),
             "pseudo_negatives": self._negatives,
             "pseudo_negatives_on_objects": self._negatives_on_objects,
+            "pseudo_negatives_near_objects": self._negatives_near_objects,
             "pseudo_boxes": self._pseudo_boxes,
             "pseudo_boxes_correct": self._pseudo_boxes_correct,
             "pseudo_objects": self._pseudo_objects,
@@ -485,6 +489,6 @@ class StreamLabelingEnv(gym.Env):
 
 
 _EPISODE_KEYS = ("_episode", "_frames", "_t", "_map_val", "_queries", "_pseudo", "_negatives",
-                 "_negatives_on_objects", "_pseudo_boxes", "_pseudo_boxes_correct",
-                 "_pseudo_objects", "_pending",
+                 "_negatives_on_objects", "_negatives_near_objects", "_pseudo_boxes",
+                 "_pseudo_boxes_correct", "_pseudo_objects", "_pending",
                  "_last_query", "_queried_features", "_last_action", "_detections", "_obs")
