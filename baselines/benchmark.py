@@ -246,14 +246,19 @@ def _on_objects(rows: list[dict], scenario: str) -> str:
     return f"{on} of {total} ({100 * on / total:.0f}%)" if total else "n/a"
 
 
+def pooled_share(rows: Sequence[dict], part: str, whole: str, missing: str = "n/a") -> str:
+    """``sum(part) / sum(whole)`` over the rows that hold both counts, as a percentage
+    (``missing`` when the whole is 0: no such rows, or nothing counted)."""
+    picked = [r for r in rows if part in r and whole in r]
+    total = sum(r[whole] for r in picked)
+    return f"{100 * sum(r[part] for r in picked) / total:.0f}%" if total else missing
+
+
 def _precision(rows: list[dict], scenario: str, policy: str) -> str:
     """Correct pseudo-label positives (IoU > 0.5 with a hidden object of their class) of
     all of ``policy``'s positives (all trials; rows older than this diagnostic lack it)."""
-    picked = [r for r in rows if r["scenario"] == scenario and r["policy"] == policy
-              and "pseudo_boxes" in r]
-    total = sum(r["pseudo_boxes"] for r in picked)
-    return f"{100 * sum(r['pseudo_boxes_correct'] for r in picked) / total:.0f}%" \
-        if total else "n/a"
+    return pooled_share([r for r in rows if r["scenario"] == scenario and r["policy"] == policy],
+                        "pseudo_boxes_correct", "pseudo_boxes")
 
 
 def table1(rows: list[dict]) -> str:

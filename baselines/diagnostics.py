@@ -15,7 +15,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from baselines.benchmark import AL_POLICIES
+from baselines.benchmark import AL_POLICIES, pooled_share
 from wsl_gym.data import Scenario
 
 __all__ = ["coverage_table", "errors_table", "query_coverage"]
@@ -62,9 +62,10 @@ def coverage_table(rows: Sequence[dict], scenarios: dict[str, tuple[Scenario, np
             "ρ(mAP, −feature cost) |", "|---|---|---|---|---|---|"]
     for name, (scenario, features) in scenarios.items():
         al = [r for r in rows if r["scenario"] == name and r["policy"] in AL_POLICIES]
+        coverage = [query_coverage(scenario, features, r["queried_frames"]) for r in al]
         for budget in sorted({r["budget"] for r in al}):
             runs = [r for r in al if r["budget"] == budget]
-            cov = [query_coverage(scenario, features, r["queried_frames"]) for r in runs]
+            cov = [c for r, c in zip(al, coverage, strict=True) if r["budget"] == budget]
             m = [r["map_test"] for r in runs]
             cells = []
             for k, sign in (("classes", 1), ("sequences", 1), ("feature_cost", -1)):
@@ -75,10 +76,11 @@ def coverage_table(rows: Sequence[dict], scenarios: dict[str, tuple[Scenario, np
         n_classes = len(scenario.class_names)
         n_sequences = len({f.sequence for f in scenario.stream})
         for policy in AL_POLICIES:
-            picked = [r for r in rows if r["scenario"] == name and r["policy"] == policy]
-            for budget in sorted({r["budget"] for r in picked}):
-                runs = [r for r in picked if r["budget"] == budget]
-                cov = [query_coverage(scenario, features, r["queried_frames"]) for r in runs]
+            for budget in sorted({r["budget"] for r in al if r["policy"] == policy}):
+                key = (policy, budget)
+                runs = [r for r in al if (r["policy"], r["budget"]) == key]
+                cov = [c for r, c in zip(al, coverage, strict=True)
+                       if (r["policy"], r["budget"]) == key]
                 mean = {k: np.mean([c[k] for c in cov]) for k in cov[0]}
                 lines.append(
                     f"| {name} | {policy} | {budget} | "
@@ -105,11 +107,8 @@ def errors_table(rows: Sequence[dict]) -> str:
         share = {k: np.mean([r["test_errors"][k] / r["test_errors"]["n_boxes"] for r in runs])
                  for k in ERROR_KINDS}
         kinds = [f"{100 * share[k]:.0f}%" for k in ERROR_KINDS]
-        boxes = sum(r.get("pseudo_boxes", 0) for r in runs)
-        correct = sum(r.get("pseudo_boxes_correct", 0) for r in runs)
-        objects = sum(r.get("pseudo_objects", 0) for r in runs)
-        precision = f"{100 * correct / boxes:.0f}%" if boxes else "-"
-        recall = f"{100 * correct / objects:.0f}%" if objects else "-"
+        precision = pooled_share(runs, "pseudo_boxes_correct", "pseudo_boxes", "-")
+        recall = pooled_share(runs, "pseudo_boxes_correct", "pseudo_objects", "-")
         lines.append(f"| {scenario} | {policy} | {budget} | {len(runs)} | "
                      f"{100 * np.mean([r['map_test'] for r in runs]):.1f} | "
                      + " | ".join(kinds) + f" | {precision} | {recall} | "

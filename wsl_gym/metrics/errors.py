@@ -35,20 +35,19 @@ def top_detection_errors(detections: Sequence[Mapping[str, np.ndarray]],
     if len(detections) != len(ground_truth):
         raise ValueError(f"detections and ground_truth must list the same images (found "
                          f"{len(detections)} and {len(ground_truth)})")
-    counts = dict.fromkeys(KINDS, 0)
+    counts = {**dict.fromkeys(KINDS, 0), "n_boxes": 0}
     labels = [np.asarray(g["labels"], dtype=np.int64) for g in ground_truth]
     hard = [np.asarray(g["difficult"], dtype=bool) for g in ground_truth]
     classes = np.unique(np.concatenate(labels)) if labels else np.array([], dtype=np.int64)
     for c in classes:
         n_c = int(sum(((lab == c) & ~h).sum() for lab, h in zip(labels, hard, strict=True)))
-        counts["n_boxes"] = counts.get("n_boxes", 0) + n_c
+        counts["n_boxes"] += n_c
         image, box, score = _class_detections(detections, int(c))
         order = np.argsort(-score, kind="stable")[:n_c]
         taken = [np.zeros(len(lab), dtype=bool) for lab in labels]
         for k in order:
             i = image[k]
             counts[_kind(box[k], int(c), ground_truth[i], labels[i], hard[i], taken[i])] += 1
-    counts.setdefault("n_boxes", 0)
     return counts
 
 
