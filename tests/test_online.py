@@ -7,6 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import scipy.linalg
+from reference import detect_reference
 
 from wsl_gym.data.boxes import box_iou, paired_box_iou
 from wsl_gym.detector import (
@@ -175,6 +176,34 @@ def test_predict_is_nms_ed_capped_and_sorted(seeded, stream):
             assert iou.max(initial=0) <= CONFIG.nms_iou
         scores = det.scores(stream, i)
         np.testing.assert_allclose(d.scores, scores[d.rois, d.labels], rtol=1e-6)
+
+
+def _by_pair(d):
+    """A frame's detections as ((roi, label) pairs, scores, boxes), sorted by pair."""
+    order = np.lexsort((d.labels, d.rois))
+    return np.stack([d.rois, d.labels], 1)[order], d.scores[order], d.boxes[order]
+
+
+def test_batched_prediction_matches_the_per_frame_reference(seeded, stream):
+    """predict / predict_many / predict_all (one product, one refinement, one compiled
+    NMS for many frames) give the straightforward per-frame path's detections (float64
+    refinement, one frame at a time)."""
+    _, _, det = seeded
+    updated = _updated(det, stream, range(0, 30, 2))
+    frames = np.array([5, 1, 17, 3, 3])
+    for d in (det, updated):
+        batched = d.predict_all(stream)
+        picked = d.predict_many(stream, frames)
+        for i in range(len(stream)):
+            ref = _by_pair(detect_reference(d, stream, i))
+            for got in (_by_pair(batched[i]), _by_pair(d.predict(stream, i))):
+                # float32 products of other shapes sum in another order (~1e-5 apart),
+                # which may swap two near-equal scores: compare the sets of detections
+                np.testing.assert_array_equal(got[0], ref[0])
+                np.testing.assert_allclose(got[1], ref[1], rtol=0, atol=1e-4)
+                np.testing.assert_allclose(got[2], ref[2], rtol=0, atol=1e-3)
+        for got, i in zip(picked, frames, strict=True):
+            np.testing.assert_array_equal(got.rois, batched[i].rois)
 
 
 def test_oracle_beats_the_seed_and_copies_are_independent(seeded, stream):

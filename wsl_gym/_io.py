@@ -1,10 +1,15 @@
-"""Atomic file writes: write to a temp file beside the target, then rename over it."""
+"""Atomic file writes (a temp file beside the target, then a rename over it) and an
+inter-process lock, so that processes making the same cache at once wait for each other
+instead of deleting each other's work."""
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
@@ -44,3 +49,44 @@ def atomic_write_png(path: str | Path, rgb: np.ndarray) -> Path:
     if not ok:
         raise OSError(f"cannot encode PNG for {path}")
     return atomic_write_bytes(path, buf.tobytes())
+
+
+_lock_fds: set[int] = set()
+"""This process's open lock-file descriptors (held or waited on)."""
+
+
+def _close_inherited_locks() -> None:
+    """In a forked child: close the lock descriptors inherited from the parent. A flock
+    belongs to the open file, which the copy shares, so a long-lived child (a vector env's
+    worker) would otherwise keep the parent's lock taken after the parent let go."""
+    for fd in _lock_fds:
+        os.close(fd)
+    _lock_fds.clear()
+
+
+os.register_at_fork(after_in_child=_close_inherited_locks)
+
+
+@contextmanager
+def file_lock(path: str | Path) -> Iterator[Path]:
+    """Hold an exclusive ``flock`` on ``path`` (created if missing) for the ``with`` block.
+
+    Blocks until every other holder, in this or another process, has left. The kernel drops
+    the lock when its holder exits or crashes, so a killed process never leaves it taken.
+    The file itself is left in place: deleting a lock file can let a second holder in.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    owner = os.getpid()
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
+    except OSError as error:
+        raise OSError(error.errno, f"cannot open lock file {path} ({error.strerror})") from None
+    _lock_fds.add(fd)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield path
+    finally:
+        if os.getpid() == owner:  # in a child forked inside the block, fd is closed already
+            _lock_fds.discard(fd)
+            os.close(fd)  # the last descriptor of the file closed: the lock is released

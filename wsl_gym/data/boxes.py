@@ -101,18 +101,51 @@ def batched_nms(
     b = as_boxes(boxes)
     s = _as_scores(scores, len(b))
     lab = _as_vector(labels, len(b), "labels").astype(np.int64)
-    order = np.argsort(-s, kind="stable")
-    limit = len(order) if max_output is None else int(max_output)
-    return _greedy_batched_nms(np.ascontiguousarray(b, dtype=np.float64), lab, order,
-                               float(iou_threshold), limit)
+    limit = len(b) if max_output is None else int(max_output)
+    keep, count = nms_per_image(b[None], s[None], lab[None], np.array([len(b)]),
+                                iou_threshold, limit)
+    return keep[0, :count[0]]
+
+
+def nms_per_image(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray,
+                  counts: np.ndarray, iou_threshold: float, max_output: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """`batched_nms` of many images in one compiled call.
+
+    ``boxes: (F, n, 4)``, ``scores: (F, n)``, ``labels: (F, n)``; image ``f`` keeps at
+    most its ``counts[f]`` best-scored entries in play (the others, e.g. padding scored
+    -inf, are ignored). Returns ``keep: (F, max_output)`` int64
+    (image ``f``'s kept indices in its first ``n_kept[f]`` entries, -1 after) and
+    ``n_kept: (F,)``. Inputs are trusted (the detector's own arrays): no validation.
+    """
+    return _nms_per_image(np.ascontiguousarray(boxes, dtype=np.float64),
+                          np.ascontiguousarray(scores, dtype=np.float64),
+                          np.ascontiguousarray(labels, dtype=np.int64),
+                          np.asarray(counts, dtype=np.int64), float(iou_threshold),
+                          max(int(max_output), 0))
+
+
+@numba.njit(cache=True)
+def _nms_per_image(b: np.ndarray, s: np.ndarray, lab: np.ndarray, counts: np.ndarray,
+                   iou_threshold: float, limit: int
+                   ) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
+    F = b.shape[0]
+    keep = np.full((F, limit), -1, dtype=np.int64)
+    n_kept = np.zeros(F, dtype=np.int64)
+    for f in range(F):
+        order = np.argsort(-s[f], kind="mergesort")[:counts[f]]
+        n_kept[f] = _greedy_batched_nms(b[f], lab[f], order, iou_threshold, limit, keep[f])
+    return keep, n_kept
 
 
 @numba.njit(cache=True)
 def _greedy_batched_nms(b: np.ndarray, lab: np.ndarray, order: np.ndarray,
-                        iou_threshold: float, limit: int) -> np.ndarray:  # pragma: no cover
+                        iou_threshold: float, limit: int,
+                        keep: np.ndarray) -> int:  # pragma: no cover
+    """Greedy per-label NMS over ``order`` (indices by descending score) into ``keep``;
+    returns how many were kept."""
     n = len(order)
     suppressed = np.zeros(n, dtype=np.bool_)
-    keep = np.empty(min(n, max(limit, 0)), dtype=np.int64)
     kept = 0
     for p in range(n):
         if kept >= limit:
@@ -134,7 +167,7 @@ def _greedy_batched_nms(b: np.ndarray, lab: np.ndarray, order: np.ndarray,
             iou = inter / union if union > 0 else 0.0
             if iou > iou_threshold:
                 suppressed[q] = True
-    return keep[:kept]
+    return kept
 
 
 def clip_boxes(boxes: ArrayLike, width: int, height: int) -> np.ndarray:

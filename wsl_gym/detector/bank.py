@@ -16,10 +16,12 @@ positives and background candidates, box-refinement pairs), made by
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import torch
 
+from wsl_gym._io import atomic_npy, file_lock
 from wsl_gym.data.boxes import as_boxes, box_iou
 from wsl_gym.data.scenario import Frame
 from wsl_gym.detector.falkon import GaussianKernel
@@ -86,6 +88,10 @@ class FeatureBasis:
         for start, block in self.kernel.blocks(Xn, self.centers):
             out[start:start + len(block)] = block.numpy()
         return out
+
+    def refine_dims(self, n_features: int) -> int:
+        """Columns of :meth:`refine_features` for ``n_features``-dim raw features."""
+        return n_features if self.projection is None else self.projection.shape[1]
 
     def refine_features(self, X: np.ndarray) -> np.ndarray:
         """What the box refiner regresses from: normalised (and projected) ``X``, float32."""
@@ -191,12 +197,17 @@ class FrameBank:
 
     ``features`` is a :class:`~wsl_gym.features.cache.SplitFeatures`; ``frames`` the
     split's frames (image sizes for clipping, ground truth for :meth:`ground_truth`).
-    Kernel rows ``(P_i, M)`` and refinement features are computed per frame on first use
-    and kept (``precompute()`` does all frames at once); memory ``P M`` float32 per frame.
+    Kernel rows ``(P_i, M)`` and refinement features ``(P_i, r)`` are computed per frame on
+    first use and kept (``precompute()`` does all frames at once); memory ``P (M + r)``
+    float32 per frame. With ``cache`` (a path prefix), ``precompute()`` writes them to
+    ``<cache>.kernel.npy`` and ``<cache>.refine.npy`` once (temp file + rename, under a
+    lock) and every bank made later with the same prefix memory-maps them: processes
+    share one copy in the page cache and nothing is recomputed.
     """
 
     def __init__(self, features, frames: tuple[Frame, ...] | list[Frame], basis: FeatureBasis,
-                 negative_iou: float = 0.3, refine_min_iou: float = 0.6) -> None:
+                 negative_iou: float = 0.3, refine_min_iou: float = 0.6,
+                 cache: str | Path | None = None) -> None:
         if len(features) != len(frames):
             raise ValueError(f"features cover {len(features)} frames but {len(frames)} frames "
                              f"were given")
@@ -205,13 +216,38 @@ class FrameBank:
         self.basis = basis
         self.negative_iou = negative_iou
         self.refine_min_iou = refine_min_iou
+        self.cache = None if cache is None else Path(cache)
         n, p = features.boxes.shape[:2]
-        self._kernel = np.zeros((n, p, basis.n_centers), dtype=np.float32)
-        self._refine: list[np.ndarray | None] = [None] * n
-        self._ready = np.zeros(n, dtype=bool)
+        self.counts = np.asarray(features.num_proposals, dtype=np.int64)
+        self.sizes = np.array([[f.width, f.height] for f in self.frames],
+                              dtype=np.float64).reshape(n, 2)
+        if self.cache is not None and self._cache_paths()[0].exists():
+            self._kernel, self._refine = self._open_cache()
+            self._ready = np.ones(n, dtype=bool)
+        else:
+            self._kernel = np.zeros((n, p, basis.n_centers), dtype=np.float32)
+            self._refine = np.zeros((n, p, basis.refine_dims(features.roi_features.shape[2])),
+                                    dtype=np.float32)
+            self._ready = np.zeros(n, dtype=bool)
 
     def __len__(self) -> int:
         return len(self.frames)
+
+    def _cache_paths(self) -> tuple[Path, Path]:
+        return (self.cache.with_name(self.cache.name + ".kernel.npy"),
+                self.cache.with_name(self.cache.name + ".refine.npy"))
+
+    def _open_cache(self) -> tuple[np.ndarray, np.ndarray]:
+        """The cached arrays, memory-mapped read-only, checked against this split."""
+        arrays = tuple(np.load(path, mmap_mode="r") for path in self._cache_paths())
+        n, p = self.features.boxes.shape[:2]
+        expected = ((n, p, self.basis.n_centers),
+                    (n, p, self.basis.refine_dims(self.features.roi_features.shape[2])))
+        found = tuple(a.shape for a in arrays)
+        if found != expected:
+            raise ValueError(f"kernel-row cache {self.cache} holds arrays of shapes {found}, "
+                             f"expected {expected}; delete it to rebuild")
+        return arrays
 
     def _check_index(self, i: int) -> int:
         if not (isinstance(i, int | np.integer) and 0 <= i < len(self)):
@@ -219,27 +255,48 @@ class FrameBank:
                              f"{len(self)} frames")
         return int(i)
 
-    def _fill(self, indices: np.ndarray) -> None:
-        todo = [int(i) for i in indices if not self._ready[i]]
-        if not todo:
+    def _fill(self, indices: np.ndarray, kernel: np.ndarray | None = None,
+              refine: np.ndarray | None = None) -> None:
+        indices = np.asarray(indices, dtype=np.int64)
+        todo = indices[~self._ready[indices]]
+        if not len(todo):
             return
-        counts = self.features.num_proposals[todo]
+        kernel = self._kernel if kernel is None else kernel
+        refine = self._refine if refine is None else refine
+        counts = self.counts[todo]
         X = np.concatenate([self.features.proposals(i)[2] for i in todo])
         K = self.basis.kernel_rows(X)
         R = self.basis.refine_features(X)
         offsets = np.concatenate([[0], np.cumsum(counts)])
         for i, lo, hi in zip(todo, offsets[:-1], offsets[1:], strict=True):
-            self._kernel[i, :hi - lo] = K[lo:hi]
-            self._refine[i] = R[lo:hi]
+            kernel[i, :hi - lo] = K[lo:hi]
+            refine[i, :hi - lo] = R[lo:hi]
             self._ready[i] = True
 
     def precompute(self, batch: int = 32) -> FrameBank:
-        """Compute the kernel rows of every frame now; returns ``self``."""
+        """Compute the kernel rows of every frame now (or map them from ``cache``);
+        returns ``self``."""
         if self._ready.all():
             return self
-        for start in range(0, len(self), batch):
-            self._fill(np.arange(start, min(start + batch, len(self))))
+        if self.cache is None:
+            for start in range(0, len(self), batch):
+                self._fill(np.arange(start, min(start + batch, len(self))))
+            return self
+        with file_lock(self.cache.with_name(self.cache.name + ".lock")):
+            if not self._cache_paths()[0].exists():
+                self._write_cache(batch)
+        self._kernel, self._refine = self._open_cache()
+        self._ready[:] = True
         return self
+
+    def _write_cache(self, batch: int) -> None:
+        kernel_path, refine_path = self._cache_paths()
+        with atomic_npy(refine_path, self._refine.shape) as refine, \
+                atomic_npy(kernel_path, self._kernel.shape) as kernel:
+            done = self._ready.copy()
+            kernel[done], refine[done] = self._kernel[done], self._refine[done]
+            for start in range(0, len(self), batch):
+                self._fill(np.arange(start, min(start + batch, len(self))), kernel, refine)
 
     def kernel_rows_all(self) -> np.ndarray:
         """All kernel rows ``(N, P, M)`` (zero past each frame's proposal count); call
@@ -248,17 +305,39 @@ class FrameBank:
             raise RuntimeError("call precompute() before kernel_rows_all()")
         return self._kernel
 
+    def refine_features_all(self) -> np.ndarray:
+        """All refinement features ``(N, P, r)``; call :meth:`precompute` first."""
+        if not self._ready.all():
+            raise RuntimeError("call precompute() before refine_features_all()")
+        return self._refine
+
+    def kernel_block(self, frames: np.ndarray) -> np.ndarray:
+        """Kernel rows ``(F, P, M)`` of ``frames`` (a view when they are consecutive)."""
+        self._fill(frames)
+        if len(frames) and (np.diff(frames) == 1).all():
+            return self._kernel[frames[0]:frames[-1] + 1]
+        return self._kernel[frames]
+
+    def candidate_rows(self, frames: np.ndarray, rois: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """Refinement features ``(F n, r)`` float32 and proposal boxes ``(F n, 4)``
+        float64 of proposals ``rois: (F, n)`` of ``frames: (F,)``."""
+        self._fill(frames)
+        at = (frames[:, None], rois)
+        return (self._refine[at].reshape(rois.size, -1),
+                self.features.boxes[at].reshape(rois.size, 4).astype(np.float64))
+
     def kernel(self, i: int) -> np.ndarray:
         """Kernel rows ``(P_i, M)`` float32 of frame ``i``'s proposals."""
         i = self._check_index(i)
         self._fill(np.array([i]))
-        return self._kernel[i, :int(self.features.num_proposals[i])]
+        return self._kernel[i, :int(self.counts[i])]
 
     def refine_features(self, i: int) -> np.ndarray:
         """Refinement features ``(P_i, r)`` float32 of frame ``i``'s proposals."""
         i = self._check_index(i)
         self._fill(np.array([i]))
-        return self._refine[i]
+        return self._refine[i, :int(self.counts[i])]
 
     def proposals(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Frame ``i``'s proposal boxes ``(P_i, 4)`` and raw features ``(P_i, D)``."""

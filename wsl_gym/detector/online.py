@@ -53,7 +53,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from wsl_gym.data.boxes import batched_nms, clip_boxes
+from wsl_gym.data.boxes import clip_boxes, nms_per_image
 from wsl_gym.data.scenario import frame_annotations
 from wsl_gym.detector.bank import Detections, FeatureBasis, FrameBank, FrameExamples
 from wsl_gym.detector.falkon import (
@@ -399,49 +399,54 @@ class OnlineDetector:
                 ) -> Detections:
         """Detections of frame ``i`` (module docstring: refinement, NMS, at most
         ``max_detections``, by default the config's 100)."""
-        return self._detect(bank, i, self.scores(bank, i), max_detections)
+        i = bank._check_index(i)
+        return self.predict_many(bank, np.array([i]), max_detections)[0]
 
-    def _detect(self, bank: FrameBank, i: int, S: np.ndarray,
-                max_detections: int | None = None) -> Detections:
-        """Detections of frame ``i`` from its proposals' class scores ``S: (P_i, k)``."""
-        return self._detect_many(bank, [i], [S], max_detections)[0]
-
-    def _detect_many(self, bank: FrameBank, frames: Sequence[int], scores: Sequence[np.ndarray],
+    def predict_many(self, bank: FrameBank, frames: Sequence[int] | np.ndarray,
                      max_detections: int | None = None) -> list[Detections]:
-        """:meth:`_detect` of several frames, their candidates refined in one call."""
+        """:meth:`predict` of several frames of ``bank``: their proposals scored in one
+        product, their candidates refined and NMS-ed in one call each."""
+        self._check_bank(bank)
+        frames = np.asarray(frames, dtype=np.int64).reshape(-1)
+        K = bank.kernel_block(frames)
+        S = (K.reshape(-1, K.shape[2]) @ self._alpha32).reshape(len(frames), K.shape[1], -1)
+        return self._detect_frames(bank, frames, S, max_detections)
+
+    def _detect_frames(self, bank: FrameBank, frames: np.ndarray, S: np.ndarray,
+                       max_detections: int | None = None) -> list[Detections]:
+        """Detections of ``frames`` from their proposals' class scores ``S: (F, P, k)``
+        (rows past a frame's proposal count are ignored): the ``candidates`` best
+        (proposal, class) pairs of each frame, refined by their class's regressor,
+        clipped, per-class NMS, at most ``max_detections``."""
         cfg = self.config
         limit = cfg.max_detections if max_detections is None else max_detections
-        picks = []
-        for S in scores:
-            flat = S.reshape(-1)
-            n = min(cfg.candidates, len(flat))
-            top = np.argpartition(-flat, n - 1)[:n] if n < len(flat) else np.arange(len(flat))
-            picks.append((top, flat[top].astype(np.float64)))
-        rois = [np.divmod(top, self.n_classes) for top, _ in picks]
-        X = np.concatenate([bank.refine_features(i)[r] for i, (r, _) in zip(frames, rois,
-                                                                              strict=True)])
-        B = np.concatenate([bank.proposals(i)[0][r] for i, (r, _) in zip(frames, rois,
-                                                                           strict=True)])
-        L = np.concatenate([lab for _, lab in rois])
-        refined = self.refiner_.predict(X, B, L)
-        out, start = [], 0
-        for i, (r, lab), (_, sc) in zip(frames, rois, picks, strict=True):
-            frame = bank.frames[i]
-            box = clip_boxes(refined[start:start + len(r)], frame.width, frame.height)
-            start += len(r)
-            keep = batched_nms(box, sc, lab, cfg.nms_iou, limit)
-            out.append(Detections(box[keep], sc[keep], lab[keep], r[keep]))
+        F, P, k = S.shape
+        counts = bank.counts[frames] * k
+        flat = S.reshape(F, P * k)
+        if (counts < P * k).any():
+            flat = flat.copy()
+            flat[np.arange(P * k)[None, :] >= counts[:, None]] = -np.inf
+        n = min(cfg.candidates, P * k)
+        top = (np.argpartition(-flat, n - 1, axis=1)[:, :n] if n < P * k
+               else np.broadcast_to(np.arange(P * k), (F, n)))
+        scores = np.take_along_axis(flat, top, axis=1).astype(np.float64)
+        rois, labels = np.divmod(top, k)
+        R, B = bank.candidate_rows(frames, rois)
+        refined = self.refiner_.apply(R, B, labels.reshape(-1)).reshape(F, n, 4)
+        upper = bank.sizes[frames] - 1
+        refined = np.clip(refined, 0.0, np.concatenate([upper, upper], 1)[:, None, :])
+        valid = np.minimum(counts, n)
+        keep, n_kept = nms_per_image(refined, scores, labels, valid, cfg.nms_iou, limit)
+        out = []
+        for f in range(F):
+            kf = keep[f, :n_kept[f]]
+            out.append(Detections(refined[f, kf], scores[f, kf], labels[f, kf], rois[f, kf]))
         return out
 
     def predict_all(self, bank: FrameBank) -> list[Detections]:
         """:meth:`predict` of every frame of ``bank``, scored in one product over the
         whole split."""
-        self._check_bank(bank)
-        K = bank.precompute().kernel_rows_all()
-        S = (K.reshape(-1, K.shape[2]) @ self._alpha32).reshape(*K.shape[:2], -1)
-        counts = bank.features.num_proposals
-        frames = range(len(bank))
-        return self._detect_many(bank, frames, [S[i, :int(counts[i])] for i in frames])
+        return self.predict_many(bank, np.arange(len(bank)))
 
     def evaluate(self, bank: FrameBank, use_07_metric: bool = True) -> DetectionMetrics:
         """VOC mAP at IoU 0.5 of this detector on every frame of ``bank``."""

@@ -186,6 +186,8 @@ class BoxRefiner:
         self.target_std_ = np.ones((C, 4))
         self.coef_ = np.zeros((C, D, 4))
         self.intercept_ = np.zeros((C, 4))
+        self._coef32 = np.zeros((C, D, 4), dtype=np.float32)
+        self._intercept32 = np.zeros((C, 4), dtype=np.float32)
 
     def fit(self, features: ArrayLike, boxes: ArrayLike, gt_boxes: ArrayLike,
             labels: ArrayLike, n_classes: int) -> BoxRefiner:
@@ -282,6 +284,7 @@ class BoxRefiner:
         self.has_model_[c] = n >= self.min_pairs
         if not self.has_model_[c]:
             self.coef_[c], self.intercept_[c] = 0.0, 0.0
+            self._coef32[c], self._intercept32[c] = 0.0, 0.0
             return
         A = torch.from_numpy(self.feature_scatter_[c].copy())
         A.diagonal().add_(float(self.penalty))
@@ -294,6 +297,7 @@ class BoxRefiner:
         W = torch.linalg.solve_triangular(L.mT, y, upper=True).numpy()
         self.coef_[c] = W
         self.intercept_[c] = -self.feature_mean_[c] @ W
+        self._coef32[c], self._intercept32[c] = W, self.intercept_[c]
 
     def predict(self, features: ArrayLike, boxes: ArrayLike, labels: ArrayLike, *,
                 width: int | None = None, height: int | None = None) -> np.ndarray:
@@ -313,17 +317,37 @@ class BoxRefiner:
         self._check_n_features(X)
         b = _check_boxes(boxes, X.shape[0], "boxes")
         lab = _check_labels(labels, X.shape[0], self.n_classes_)
-        deltas = np.zeros((len(b), 4))
-        for c in np.unique(lab):
+        out = self.apply(X, b, lab)
+        return out if width is None else clip_boxes(out, width, height)
+
+    def apply(self, X: np.ndarray, boxes: np.ndarray, labels: np.ndarray) -> np.ndarray:
+        """:meth:`predict` without input checks, for callers whose arrays are already
+        valid (the detector's own): ``X: (n, D)`` float32 (multiplied in float32: the
+        deltas move by ~1e-7 relative) or float64, ``boxes: (n, 4)`` float64,
+        ``labels: (n,)`` int64."""
+        deltas = np.zeros((len(boxes), 4))
+        order = np.argsort(labels, kind="stable")
+        classes, starts = np.unique(labels[order], return_index=True)
+        ends = np.append(starts[1:], len(order))
+        single = X.dtype == np.float32
+        for c, lo, hi in zip(classes, starts, ends, strict=True):
             if not self.has_model_[c]:
                 continue
-            idx = np.flatnonzero(lab == c)
-            u = X[idx].astype(np.float64) @ self.coef_[c] + self.intercept_[c]
+            idx = order[lo:hi]
+            W, b = (self._coef32[c], self._intercept32[c]) if single else (
+                self.coef_[c], self.intercept_[c])
+            u = X[idx].astype(W.dtype, copy=False) @ W + b
             deltas[idx] = u * self.target_std_[c] + self.target_mean_[c]
-        out = decode_deltas(b, deltas)
-        unchanged = ~self.has_model_[lab]
-        out[unchanged] = b[unchanged]
-        return out if width is None else clip_boxes(out, width, height)
+        out = decode_deltas(boxes, deltas)
+        unchanged = ~self.has_model_[labels]
+        out[unchanged] = boxes[unchanged]
+        return out
+
+    def __setstate__(self, state: dict) -> None:
+        vars(self).update(state)
+        if "coef_" in state and "_coef32" not in state:  # pickled before apply() existed
+            self._coef32 = self.coef_.astype(np.float32)
+            self._intercept32 = self.intercept_.astype(np.float32)
 
     def copy(self) -> BoxRefiner:
         """An independent copy: small arrays copied, the ``(D, D)`` scatters shared.
