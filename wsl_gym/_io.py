@@ -51,6 +51,26 @@ def atomic_write_png(path: str | Path, rgb: np.ndarray) -> Path:
     return atomic_write_bytes(path, buf.tobytes())
 
 
+@contextmanager
+def atomic_npy(path: str | Path, shape: tuple[int, ...], dtype=np.float32) -> Iterator[np.ndarray]:
+    """A writable memory-mapped ``.npy`` of ``shape`` that appears at ``path`` only when
+    the ``with`` block ends without an error (written beside it, then renamed)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        array = np.lib.format.open_memmap(tmp, mode="w+", dtype=dtype, shape=shape)
+        yield array
+        array.flush()
+        del array
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
 _lock_fds: set[int] = set()
 """This process's open lock-file descriptors (held or waited on)."""
 
