@@ -4,6 +4,10 @@ __version__ = "0.1.0"
 
 from gymnasium.envs.registration import register
 
+from wsl_gym import _fork
+
+_fork.register()  # forked workers (AsyncVectorEnv's default) run torch on one thread
+
 ENV_IDS = ("wsl_gym/StreamLabeling-v0", "wsl_gym/StreamLabelingSmallShift-v0")
 """The registered environment ids (large-shift and small-shift presets by default)."""
 

@@ -5,6 +5,14 @@
 ``load_assets`` prepares the feature cache when needed and fits the seed detector, whose
 pickle is cached beside the features under a name derived from the detector's
 ``MODEL_VERSION``, its config and the feature fingerprint (temp file + rename).
+
+This runs inside ``gym.make``, from whatever script the user wrote, so it starts no
+processes: a spawned or forkserver worker re-imports the caller's ``__main__``, which
+without an ``if __name__ == "__main__"`` guard makes the environment again in the worker
+(a preset renders in-process; ``wsl-gym make-scenario`` is the parallel way). Each step
+that writes a cache holds a file lock (rendering a preset, preparing its features,
+fitting the seed), so processes making the same environment at once (the workers of a
+vector env on a fresh machine) wait for the first, then reuse its work.
 """
 
 from __future__ import annotations
@@ -16,7 +24,7 @@ import pickle
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from wsl_gym._io import atomic_write_bytes
+from wsl_gym._io import atomic_write_bytes, file_lock
 from wsl_gym.data import Scenario, load_scenario
 from wsl_gym.data.synthetic import make_scenario
 from wsl_gym.data.synthetic.presets import PRESETS
@@ -35,7 +43,9 @@ def home() -> Path:
 def resolve_scenario(scenario: str | Path) -> Path:
     """A scenario directory: a preset name is rendered (once) under :func:`home`."""
     if isinstance(scenario, str) and scenario in PRESETS:
-        return make_scenario(scenario, home() / "scenarios" / scenario, progress=False)
+        root = home() / "scenarios" / scenario
+        with file_lock(root.parent / f".{scenario}.lock"):  # beside it: a render replaces root
+            return make_scenario(scenario, root, n_jobs=1, progress=False)
     path = Path(scenario)
     if not (path / "scenario.json").exists():
         raise FileNotFoundError(f"scenario {str(scenario)!r} is neither a preset "
@@ -63,10 +73,11 @@ def load_assets(scenario: str | Path, config: DetectorConfig) -> Assets:
     key = hashlib.sha256(json.dumps([MODEL_VERSION, asdict(config), manifest], sort_keys=True,
                                     default=str).encode()).hexdigest()[:16]
     path = root / "features" / f"seed-detector-{key}.pkl"
-    if path.exists():
-        with open(path, "rb") as f:
-            detector = pickle.load(f)
-    else:
-        detector = seed_detector(loaded, features, config)
-        atomic_write_bytes(path, pickle.dumps(detector, protocol=pickle.HIGHEST_PROTOCOL))
+    with file_lock(path.with_suffix(".lock")):
+        if path.exists():
+            with open(path, "rb") as f:
+                detector = pickle.load(f)
+        else:
+            detector = seed_detector(loaded, features, config)
+            atomic_write_bytes(path, pickle.dumps(detector, protocol=pickle.HIGHEST_PROTOCOL))
     return Assets(loaded, features, detector)

@@ -9,7 +9,10 @@ Layout under ``SCENARIO/features/``::
 
 Work is saved one batch at a time (temp file + rename), so an interrupted or failed run
 keeps every batch finished before it and the next run continues from there; batch
-boundaries are fixed, so the result is identical to an uninterrupted run. The cache is
+boundaries are fixed, so the result is identical to an uninterrupted run. A split counts
+only once the manifest marks it complete, which happens after its arrays are written.
+``prepare_features`` holds the lock file ``features/.lock`` throughout, so a second process
+preparing the same scenario waits and then finds the work done. The cache is
 rebuilt when the extractor fingerprint changes and a split is recomputed when its images
 or boxes change. RoI features are stored as float16.
 """
@@ -25,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from wsl_gym._io import atomic_write_bytes, atomic_write_json
+from wsl_gym._io import atomic_write_bytes, atomic_write_json, file_lock
 from wsl_gym._progress import progress_bar
 from wsl_gym.data.images import read_image
 from wsl_gym.data.scenario import SPLITS, Frame, Scenario
@@ -34,6 +37,8 @@ from wsl_gym.features.extractor import FeatureExtractor
 CACHE_VERSION = 1
 ARRAYS = ("boxes", "objectness", "num_proposals", "roi_features", "image_features",
           "gt_features", "gt_offsets")
+LOCK = ".lock"
+"""The lock file in ``features/``, held while preparing (never deleted, see `file_lock`)."""
 
 
 class CacheError(RuntimeError):
@@ -153,11 +158,24 @@ def prepare_features(
         raise ValueError(f"scenario {scenario.name!r} has no root directory to cache into")
     extractor = extractor or FeatureExtractor()
     root = Path(scenario.root) / "features"
+    with file_lock(root / LOCK):
+        _prepare(scenario, extractor, root, progress, splits)
+    return root
+
+
+def _prepare(scenario: Scenario, extractor: FeatureExtractor, root: Path, progress: bool,
+             splits: tuple[str, ...]) -> None:
+    """`prepare_features`' work, run while holding its lock."""
     fingerprint = _fingerprint(extractor.fingerprint())
     manifest_path = root / "manifest.json"
     manifest = _read_manifest(manifest_path)
     if manifest.get("fingerprint") != fingerprint:
-        shutil.rmtree(root, ignore_errors=True)
+        root.mkdir(parents=True, exist_ok=True)
+        for entry in root.iterdir():  # everything but the lock we hold
+            if entry.is_dir():
+                shutil.rmtree(entry)
+            elif entry.name != LOCK:
+                entry.unlink()
         manifest = {"fingerprint": fingerprint, "splits": {}}
     n_props = extractor.num_proposals
     bs = extractor.config.batch_size
@@ -187,7 +205,6 @@ def prepare_features(
         atomic_write_json(manifest_path, manifest)
         shutil.rmtree(chunk_dir, ignore_errors=True)
     shutil.rmtree(root / "chunks", ignore_errors=True)
-    return root
 
 
 def _consolidate(root: Path, split: str, chunks: list[Path], n: int, n_props: int,

@@ -227,7 +227,10 @@ def make_scenario(
     """Render ``preset`` (a name or a `WorldConfig`) with ``seed`` into ``out``.
 
     Returns ``out``. Skips the work when ``out`` already holds the same intact scenario,
-    unless ``force``. Uses ``n_jobs`` worker processes (1: in this process).
+    unless ``force``. Uses ``n_jobs`` worker processes (1: in this process); once torch is
+    loaded they are spawned, which re-imports the caller's ``__main__``, so code that may
+    run from a script without an ``if __name__ == "__main__"`` guard passes ``n_jobs=1``.
+    The output is byte-identical for every ``n_jobs``.
     """
     config = get_preset(preset) if isinstance(preset, str) else preset
     root = Path(out)

@@ -1,0 +1,160 @@
+"""The environment starts safely however it is started: from a script without a main guard,
+from two processes at once on a fresh machine, and in forked vector-env workers.
+
+Each case runs in a subprocess with a timeout, so that a hang fails instead of blocking.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from wsl_gym.data import load_scenario
+from wsl_gym.data.synthetic import generate, get_preset, is_intact, make_scenario
+from wsl_gym.features import cache as cache_module
+from wsl_gym.features.cache import prepare_features
+
+TIMEOUT = 600
+"""Seconds a fresh start may take (rendering, features and seed: tens of seconds)."""
+
+UNGUARDED = textwrap.dedent("""\
+    import gymnasium as gym, wsl_gym
+    env = gym.make("wsl_gym/StreamLabeling-v0", scenario="tiny", budget=10)
+    env.reset(seed=0)
+    obs, reward, terminated, truncated, info = env.step(1)
+    print("reward", reward)
+    print("obs", obs.tolist())
+""")
+"""A new user's first script: no ``if __name__ == "__main__"`` guard, the preset by name."""
+
+
+def _env(home: Path, threads: int | None = 1) -> dict[str, str]:
+    """The environment of a run with ``home`` as ``WSL_GYM_HOME``, on ``threads`` OpenMP
+    threads (None: torch's default); one is much faster on a busy machine."""
+    env = {**os.environ, "WSL_GYM_HOME": str(home), "CI": "true"}
+    env.pop("OMP_NUM_THREADS", None)
+    return env if threads is None else {**env, "OMP_NUM_THREADS": str(threads)}
+
+
+def _check(code: int, out: str, err: str, what: str) -> str:
+    """``out``, the stdout of a run that must have exited 0 and printed a reward."""
+    assert code == 0, f"{what} exited {code}:\n{err[-3000:]}"
+    assert "reward " in out, f"{what} printed no reward:\n{out}\n{err[-3000:]}"
+    return out
+
+
+@pytest.mark.parametrize("how", ["file", "stdin"])
+def test_unguarded_script_makes_a_preset_on_a_fresh_home(tmp_path, how):
+    home = tmp_path / "home"  # empty: the preset is rendered, prepared and fitted here
+    script = tmp_path / "first_try.py"
+    script.write_text(UNGUARDED)
+    command = [sys.executable, str(script) if how == "file" else "-"]
+    run = subprocess.run(command, input=None if how == "file" else UNGUARDED,
+                         capture_output=True, text=True, cwd=tmp_path, env=_env(home),
+                         timeout=TIMEOUT)
+    _check(run.returncode, run.stdout, run.stderr, f"the unguarded script ({how})")
+    assert is_intact(home / "scenarios" / "tiny", get_preset("tiny"), 0)
+
+
+def test_two_processes_making_the_same_preset_at_once_share_the_work(tmp_path):
+    home = tmp_path / "home"
+    script = tmp_path / "first_try.py"
+    script.write_text(UNGUARDED)
+    procs = [subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=_env(home))
+             for _ in range(2)]
+    try:
+        outs = []
+        for k, p in enumerate(procs):
+            out, err = p.communicate(timeout=TIMEOUT)
+            outs.append(_check(p.returncode, out, err, f"process {k}"))
+    finally:
+        for p in procs:
+            p.kill()
+    assert outs[0] == outs[1]
+    features = home / "scenarios" / "tiny" / "features"
+    assert not (features / "chunks").exists()
+    assert len(list(features.glob("seed-detector-*.pkl"))) == 1
+    manifest = json.loads((features / "manifest.json").read_text())
+    assert all(entry["complete"] for entry in manifest["splits"].values())
+
+
+VECTOR = textwrap.dedent("""\
+    import sys
+    import numpy as np, gymnasium as gym, torch, wsl_gym
+    torch.set_num_threads(2)  # the parent's dummy env starts an OpenMP team, as on any multicore
+    ACTIONS = np.array([[2, 1], [1, 0], [0, 2]])
+    SETTINGS = dict(scenario=sys.argv[1], budget=5)
+
+    envs = gym.make_vec("wsl_gym/StreamLabeling-v0", num_envs=2, vectorization_mode="async",
+                        **SETTINGS)  # Gymnasium's default context: fork on Linux
+    forked = [envs.reset(seed=[0, 1])[0][0]]
+    for actions in ACTIONS:
+        obs, reward, terminated, truncated, info = envs.step(actions)
+        forked += [obs[0], reward[0]]
+    envs.close()
+    print("reward", forked[-1])
+
+    env = gym.make("wsl_gym/StreamLabeling-v0", **SETTINGS)  # the first worker, in-process
+    alone = [env.reset(seed=0)[0]]
+    for action in ACTIONS[:, 0]:
+        obs, reward, terminated, truncated, info = env.step(action)
+        alone += [obs, reward]
+    print("same as in-process", all(np.array_equal(a, b) for a, b in zip(forked, alone)))
+""")
+
+
+def test_async_vector_env_with_forked_workers_steps_like_a_sync_one(tiny_features, tmp_path):
+    run = subprocess.run([sys.executable, "-", str(tiny_features[0].root)], input=VECTOR,
+                         capture_output=True, text=True, cwd=tmp_path,
+                         env=_env(tmp_path, threads=None), timeout=300)
+    out = _check(run.returncode, run.stdout, run.stderr, "make_vec(vectorization_mode='async')")
+    assert "same as in-process True" in out, out
+
+
+def test_render_interrupted_midway_leaves_nothing_to_trust(tmp_path, monkeypatch):
+    real, rendered = generate._render, []
+
+    def interrupted(args):
+        if len(rendered) == 3:
+            raise KeyboardInterrupt
+        rendered.append(args)
+        return real(args)
+
+    monkeypatch.setattr(generate, "_render", interrupted)
+    root = tmp_path / "tiny"
+    with pytest.raises(KeyboardInterrupt):
+        make_scenario("tiny", root, n_jobs=1, progress=False)
+    assert list(tmp_path.iterdir()) == []  # neither the scenario nor its temp folder
+    assert not is_intact(root, get_preset("tiny"), 0)
+    monkeypatch.setattr(generate, "_render", real)
+    make_scenario("tiny", root, n_jobs=1, progress=False)
+    assert is_intact(root, get_preset("tiny"), 0)
+
+
+def test_prepare_crashed_after_writing_arrays_is_not_trusted(tiny_dir, tmp_path, monkeypatch):
+    root = tmp_path / "tiny"
+    shutil.copytree(tiny_dir, root, ignore=shutil.ignore_patterns("features"))
+    scenario = load_scenario(root)
+    real = cache_module._consolidate
+
+    def crash_after(*args):
+        real(*args)
+        raise KeyboardInterrupt  # killed before the manifest says "complete"
+
+    monkeypatch.setattr(cache_module, "_consolidate", crash_after)
+    with pytest.raises(KeyboardInterrupt):
+        prepare_features(scenario, splits=("val",), progress=False)
+    manifest_path = root / "features" / "manifest.json"
+    assert (root / "features" / "val.roi_features.npy").exists()
+    assert json.loads(manifest_path.read_text())["splits"]["val"]["complete"] is False
+    monkeypatch.setattr(cache_module, "_consolidate", real)
+    prepare_features(scenario, splits=("val",), progress=False)
+    assert json.loads(manifest_path.read_text())["splits"]["val"]["complete"] is True
