@@ -12,8 +12,8 @@ $(VENV)/.installed: $(BIN)/python pyproject.toml
 	$(BIN)/pip install --quiet -e .
 	touch $@
 
-$(VENV)/.installed-dev: $(BIN)/python pyproject.toml
-	$(BIN)/pip install --quiet -e ".[dev]"
+$(VENV)/.installed-dev: $(BIN)/python pyproject.toml Makefile
+	$(BIN)/pip install --quiet -e ".[dev,distributed]"
 	touch $@
 
 demo: $(VENV)/.installed

@@ -8,7 +8,10 @@ its SB3 ``.zip``, see :mod:`baselines.agents`): its rows are named ``<algo>:<mod
 join those of the paper's policies. Trial ``t`` fits its seed model with detector seed
 ``t`` (Nyström centres, Minibootstrap order: the paper's trials), resets its episodes with
 seed ``t`` and seeds its policies with ``t``, so a rerun gives the same numbers. Jobs run
-in trial order and each worker keeps one env (its feature banks are large).
+in trial order and each worker keeps one env (its feature banks are large). The workers are
+processes of a pool on this machine (engine ``"process"``) or Ray actors, one process each,
+on a local Ray or a cluster (engine ``"ray"``, the ``[distributed]`` extra); only the
+executor differs, so both write the same rows and resume the same way.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import json
 import multiprocessing
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
@@ -41,7 +44,13 @@ from baselines.policies import (
 from wsl_gym._io import atomic_write_bytes, atomic_write_json
 from wsl_gym._progress import progress_bar
 
-__all__ = ["AL_POLICIES", "paper_policies", "run_benchmark", "table1"]
+__all__ = ["AL_POLICIES", "ENGINES", "paper_policies", "run_benchmark", "table1"]
+
+ENGINES = ("process", "ray")
+"""Where the episodes run: a process pool on this machine, or Ray actors."""
+
+RAY_READY_SECONDS = 120.0
+"""How long the Ray workers may take to be placed and started before the run gives up."""
 
 AL_POLICIES: dict[str, Callable[[int], Policy]] = {
     "uniform-random": lambda t: UniformRandom(seed=t),
@@ -121,12 +130,23 @@ def _episode(job: tuple) -> dict:
 
 def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequence[int],
                   out: str | Path, jobs: int = 2, settings: dict | None = None,
-                  policies: Sequence[str] | None = None, progress: bool = True) -> list[dict]:
+                  policies: Sequence[str] | None = None, progress: bool = True,
+                  engine: str = "process", address: str | None = None) -> list[dict]:
     """Run every policy (or those named in ``policies``: paper policies or model paths) x
     budget x trial on each scenario; write the results into ``out``, beside the rows of
     other (scenario, policy, budget, trial) keys already there (the rows finished so far stay in
     ``results.partial.json`` until the run ends, and a rerun with the same env
-    ``settings`` does not run them again). ``settings`` go to the env."""
+    ``settings`` does not run them again). ``settings`` go to the env. ``jobs`` workers
+    run the episodes on ``engine`` (:data:`ENGINES`); ``address`` is the Ray cluster's
+    (``"auto"``, ``"ray://host:10001"``; None: a local Ray)."""
+    if engine not in ENGINES:
+        raise ValueError(f"unknown engine {engine!r}; known: {', '.join(ENGINES)}")
+    if address is not None and engine != "ray":
+        raise ValueError(f"a Ray address ({address!r}) needs the ray engine, not {engine!r}")
+    if engine == "ray":
+        from baselines._ray import import_ray
+
+        import_ray("the ray engine")  # before any work: the hint, not a late traceback
     settings = dict(settings or {})
     known = {name: budgeted for name, (_, budgeted) in paper_policies().items()}
     for name in policies or ():
@@ -160,21 +180,76 @@ def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequenc
         bar.update()
 
     with progress_bar(len(queue), "benchmark", enabled=progress) as bar:
-        if jobs == 1:
-            for job in queue:
-                done(_episode(job))
-        else:
-            ctx = multiprocessing.get_context("forkserver")
-            threads = max(1, (os.cpu_count() or 1) // jobs)  # no oversubscription
-            with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_set_threads,
-                                     initargs=(threads,)) as pool:
-                for future in as_completed([pool.submit(_episode, job) for job in queue]):
-                    done(future.result())
+        if queue:
+            run = _ray_rows(queue, jobs, address) if engine == "ray" else _pool_rows(queue, jobs)
+            for row in run:
+                done(row)
     fresh.sort(key=lambda row: order[_row_key(row)])
     rows = previous + interrupted + fresh
     write_results(rows, out, time.perf_counter() - start)
     partial.unlink(missing_ok=True)
     return rows
+
+
+def _pool_rows(queue: list[tuple], jobs: int) -> Iterator[dict]:
+    """The rows of ``queue``'s jobs as they finish: here (``jobs`` 1) or over a pool of
+    ``jobs`` processes."""
+    if jobs == 1:
+        yield from map(_episode, queue)
+        return
+    ctx = multiprocessing.get_context("forkserver")
+    threads = max(1, (os.cpu_count() or 1) // jobs)  # no oversubscription
+    with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_set_threads,
+                             initargs=(threads,)) as pool:
+        for future in as_completed([pool.submit(_episode, job) for job in queue]):
+            yield future.result()
+
+
+class _RayWorker:
+    """A Ray actor of the benchmark: one process with its torch threads and its env."""
+
+    def __init__(self, threads: int) -> None:
+        _set_threads(threads)
+
+    def ready(self) -> bool:
+        """True once the actor runs (placed on a node, this module imported)."""
+        return True
+
+    def episode(self, job: tuple) -> dict:
+        """One job's row (:func:`_episode`, whose env cache lives in this process)."""
+        return _episode(job)
+
+
+def _ray_rows(queue: list[tuple], jobs: int, address: str | None) -> Iterator[dict]:
+    """The rows of ``queue``'s jobs as they finish, over ``jobs`` Ray actors (at most one
+    per CPU of the cluster), each reserving its share of the cluster's CPUs as torch
+    threads; the jobs go out in queue order, one to each idle actor."""
+    from baselines._ray import ray_session
+
+    with ray_session("the ray engine", address) as ray:
+        from ray.util import ActorPool
+
+        cpus = int(ray.cluster_resources().get("CPU", 0))
+        if cpus < 1:
+            raise RuntimeError(f"the Ray cluster at {address or 'local'} has no CPU")
+        n = max(1, min(jobs, cpus))
+        threads = max(1, cpus // n)  # no oversubscription, as the pool's
+        actors = [ray.remote(_RayWorker).options(num_cpus=threads).remote(threads)
+                  for _ in range(n)]
+        try:
+            started, pending = ray.wait([a.ready.remote() for a in actors], num_returns=n,
+                                        timeout=RAY_READY_SECONDS)
+            if pending:
+                raise RuntimeError(
+                    f"{len(pending)} of {n} Ray workers ({threads} CPUs each) did not start "
+                    f"within {RAY_READY_SECONDS:.0f} s on a cluster of {cpus} CPUs (fewer "
+                    f"--jobs pack more easily)")
+            ray.get(started)  # an actor that failed to start (e.g. no package) raises here
+            yield from ActorPool(actors).map_unordered(
+                lambda actor, job: actor.episode.remote(job), queue)
+        finally:
+            for actor in actors:
+                ray.kill(actor)
 
 
 def _job_key(job: tuple) -> tuple:

@@ -1,15 +1,17 @@
 """Hyper-parameter sweeps and multi-seed training on Ray Tune (the ``[distributed]`` extra).
 
 Each Ray Tune trial is one :func:`baselines.agents.train` run in its own process (one CPU
-each), ranked by its last validation return. ``ray.init()`` starts a local Ray on a
-laptop; ``address`` joins an existing cluster (``"auto"`` or ``"ray://host:10001"``),
-whose nodes need this package and the scenario at the same path.
+each), ranked by its last validation return. A local Ray is started for the sweep (and
+shut down after it) unless Ray is already initialised; ``address`` joins an existing
+cluster (``"auto"`` or ``"ray://host:10001"``), whose nodes need this package and the
+scenario at the same path.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from baselines._ray import import_ray, ray_session
 from baselines.agents import TrainConfig, train
 
 __all__ = ["search_space", "sweep"]
@@ -32,11 +34,9 @@ def sweep(algo: str, scenario: str | Path, timesteps: int, samples: int, out: st
     """``samples`` hyper-parameter sets x ``seeds``, one training run each; their results
     best first (``trial``, ``hyperparameters``, ``seed``, ``validation_return``,
     ``model``). ``hyperparameters``: fixed keyword arguments added to every sampled set."""
-    try:
-        import ray
-        from ray import tune
-    except ImportError as error:
-        raise ImportError("sweeps need Ray: pip install 'wsl-gym[distributed]'") from error
+    import_ray("sweeps")
+    from ray import tune
+
     from wsl_gym.envs.assets import resolve_scenario
 
     root = str(resolve_scenario(scenario).resolve())  # trials run in other directories
@@ -55,16 +55,14 @@ def sweep(algo: str, scenario: str | Path, timesteps: int, samples: int, out: st
         tune.report({"validation_return": record["evaluations"][-1]["mean_return"],
                      "model": str(out / f"{name}.zip")})
 
-    ray.init(address=address, ignore_reinit_error=True, include_dashboard=False,
-             log_to_driver=False)
-    tuner = tune.Tuner(
-        tune.with_resources(trainable, {"cpu": 1}),
-        param_space={**search_space(algo), "seed": tune.grid_search(list(seeds))},
-        tune_config=tune.TuneConfig(num_samples=samples, metric="validation_return",
-                                    mode="max"),
-        run_config=tune.RunConfig(name="sweep", storage_path=str(out / "ray"), verbose=0),
-    )
-    grid = tuner.fit()
+    with ray_session("sweeps", address):
+        grid = tune.Tuner(
+            tune.with_resources(trainable, {"cpu": 1}),
+            param_space={**search_space(algo), "seed": tune.grid_search(list(seeds))},
+            tune_config=tune.TuneConfig(num_samples=samples, metric="validation_return",
+                                        mode="max"),
+            run_config=tune.RunConfig(name="sweep", storage_path=str(out / "ray"), verbose=0),
+        ).fit()
     results = []
     for result in grid:
         if result.error is not None:

@@ -1,4 +1,5 @@
-"""Learned agents: train + evaluate round-trip, determinism, refused models, Ray sweep."""
+"""Learned agents: train + evaluate round-trip, determinism, refused models (the Ray
+sweep is in test_ray.py)."""
 
 from __future__ import annotations
 
@@ -97,16 +98,3 @@ def test_every_algorithm_trains(algo, root, tmp_path):
     assert record["env_steps"] >= 64
     assert (tmp_path / f"{algo}.zip").exists()
 
-
-def test_two_trial_sweep_runs_locally(root, tmp_path):
-    pytest.importorskip("ray")
-    from baselines.sweep import sweep
-
-    results = sweep("ppo", root, timesteps=64, samples=2, out=tmp_path,
-                    env={"window": 20, "budget": 3, "cross_validate": False},
-                    hyperparameters={"n_steps": 32, "batch_size": 32, "n_epochs": 1})
-    assert len(results) == 2
-    assert results[0]["validation_return"] >= results[1]["validation_return"]
-    for r in results:
-        assert {"learning_rate", "gamma", "ent_coef"} <= set(r["hyperparameters"])
-        assert (tmp_path / r["model"]).exists()

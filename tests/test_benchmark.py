@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 import pytest
 
@@ -37,6 +38,23 @@ def test_every_paper_policy_is_listed_and_unknown_ones_refused(tmp_path):
     assert sum(n.endswith("+ss-positives") for n in names) == 5
     with pytest.raises(ValueError, match="unknown policies"):
         run_benchmark(["x"], 1, [2], tmp_path, policies=["oracle"])
+
+
+def test_unknown_engines_and_a_missing_ray_are_refused_by_name(tmp_path, monkeypatch, capsys):
+    from wsl_gym.cli import main
+
+    with pytest.raises(ValueError, match="unknown engine 'dask'; known: process, ray"):
+        run_benchmark(["x"], 1, [2], tmp_path, engine="dask")
+    with pytest.raises(ValueError, match="address .'auto'. needs the ray engine"):
+        run_benchmark(["x"], 1, [2], tmp_path, address="auto")
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if the extra were not installed
+    hint = r"the ray engine needs Ray: pip install 'wsl-gym\[distributed\]'"
+    with pytest.raises(ImportError, match=hint):
+        run_benchmark(["x"], 1, [2], tmp_path, engine="ray")
+    (tmp_path / "scenario.json").write_text("{}")  # the check comes before any work
+    assert main(["benchmark", "--scenario", str(tmp_path), "--engine", "ray",
+                 "--out", str(tmp_path)]) == 2
+    assert "needs Ray: pip install" in capsys.readouterr().err
 
 
 def test_an_interrupted_run_resumes_without_rerunning_finished_rows(tiny_features, tmp_path):

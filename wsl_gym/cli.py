@@ -9,6 +9,8 @@ import time
 from pathlib import Path
 
 DEFAULT_SCENARIO_DIR = Path("scenarios")
+OPTIONAL_MODULES = {"ray"}
+"""Modules of the extras whose absence a subcommand reports as a message (the hint)."""
 
 
 class ExpectedError(RuntimeError):
@@ -189,7 +191,8 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     policies = None if args.policies is None else [
         name.strip() for name in args.policies.split(",") if name.strip()]
     rows = run_benchmark([scenario], args.trials, budgets, args.out, jobs=args.jobs,
-                         settings=_window_settings(args), policies=policies)
+                         settings=_window_settings(args), policies=policies,
+                         engine=args.engine, address=args.address)
     print(table1(rows))
     files = ", ".join(sorted(p.name for p in args.out.iterdir() if p.suffix in (".json", ".csv",
                                                                                  ".md", ".png")))
@@ -232,7 +235,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     budgets = _budgets(args.budgets)
     rows = run_benchmark([resolve_scenario(args.scenario)], args.trials, budgets, args.out,
                          jobs=args.jobs, settings=_window_settings(args),
-                         policies=[str(args.policy)])
+                         policies=[str(args.policy)], engine=args.engine,
+                         address=args.address)
     print(table1(rows))
     name = policy_name(str(args.policy))
     print(f"{sum(r['policy'] == name for r in rows)} rows of {name} added to "
@@ -306,6 +310,15 @@ def _add_window_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--window", type=int, default=None,
                    help="frames per episode, its start drawn by the trial seed (default: the "
                    "whole stream)")
+
+
+def _add_engine_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--engine", default="process",
+                   help="where the episodes run: process (a pool of --jobs processes here, "
+                   "the default) or ray (--jobs Ray actors; extra [distributed])")
+    p.add_argument("--address", default=None,
+                   help="with --engine ray: the Ray cluster to join (auto: this node's, or "
+                   "ray://host:10001; default: a local Ray)")
 
 
 def _window_settings(args: argparse.Namespace) -> dict:
@@ -430,6 +443,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policies", default=None,
                    help="comma-separated policy names (default: all of them)")
     _add_window_argument(p)
+    _add_engine_arguments(p)
     p.set_defaults(func=_cmd_benchmark)
 
     p = sub.add_parser(
@@ -472,6 +486,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("results"), help="benchmark folder")
     p.add_argument("--jobs", type=int, default=jobs_default, help="worker processes")
     _add_window_argument(p)
+    _add_engine_arguments(p)
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser(
@@ -541,7 +556,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, OSError, ExpectedError) as error:
+    except (ValueError, OSError, ExpectedError, ImportError) as error:
+        if isinstance(error, ImportError) and error.name not in OPTIONAL_MODULES:
+            raise  # a bug, not a missing extra
         print(f"wsl-gym {args.command}: error: {error}", file=sys.stderr)
         return 2
 
