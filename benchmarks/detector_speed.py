@@ -4,11 +4,12 @@ Figures and goals (issue 4), each with the ratio to a reference timed in the sam
 
 - seed fit on the labeled split (goal <= 10 s); reference: one plain ``Falkon.fit`` on the
   seed's final training set with the same centres (what a single refit costs);
-- ``add`` of 50 stream frames (queries) + ``retrain`` (goal <= 50 ms); reference: a refit
-  from scratch with the same centres on the same rows (``Falkon.fit``, Gram route);
+- ``add`` of one queried stream frame + ``retrain`` (goal <= 30 ms, what a query costs the
+  environment), and of 50 frames; reference: a refit from scratch with the same centres on
+  the same rows (``Falkon.fit``, Gram route);
 - ``predict`` of one frame from its cached kernel rows (goal <= 1 ms); reference: the same
   prediction with its kernel rows computed on the spot;
-- validation mAP over the val split (~200 frames, goal <= 50 ms); reference: the same loop
+- validation mAP over the val split (~200 frames, goal <= 25 ms); reference: the same loop
   with kernel rows computed on the spot.
 
 The banks' kernel rows are computed once before the timed loops (the env does this once
@@ -45,13 +46,23 @@ def timed(fn, repeat: int = 1) -> tuple[float, object]:
 
 
 class OnTheSpot(FrameBank):
-    """A bank that recomputes kernel rows at every call (the reference)."""
+    """A bank that recomputes kernel rows and refinement features at every call (the
+    reference)."""
 
-    def kernel(self, i: int) -> np.ndarray:
-        return self.basis.kernel_rows(self.proposals(i)[1])
+    def kernel_block(self, frames: np.ndarray) -> np.ndarray:
+        out = np.zeros((len(frames), self.features.boxes.shape[1], self.basis.n_centers),
+                       dtype=np.float32)
+        for f, i in enumerate(frames):
+            X = self.proposals(int(i))[1]
+            out[f, :len(X)] = self.basis.kernel_rows(X)
+        return out
 
-    def refine_features(self, i: int) -> np.ndarray:
-        return self.basis.refine_features(self.proposals(i)[1])
+    def candidate_rows(self, frames: np.ndarray, rois: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        at = (frames[:, None], rois)
+        X = self.features.roi_features[at].reshape(rois.size, -1)
+        return (self.basis.refine_features(X),
+                self.features.boxes[at].reshape(rois.size, 4).astype(np.float64))
 
 
 def main() -> None:
@@ -78,21 +89,24 @@ def main() -> None:
     t_bank, _ = timed(lambda: (stream.precompute(), val.precompute()))
     print(f"kernel rows of stream + val ({len(stream) + len(val)} frames), once: {t_bank:.1f} s")
 
-    frames = range(50)
-    examples = [stream.ground_truth(i) for i in frames]
+    for count in (1, 50):
+        examples = [stream.ground_truth(i) for i in range(count)]
 
-    def add_and_retrain():
-        new = det.copy()
-        for e in examples:
-            new.add(e)
-        return new.retrain()
+        def add_and_retrain(examples=examples):
+            new = det.copy()
+            for e in examples:
+                new.add(e)
+            return new.retrain()
 
-    t_add, updated = timed(add_and_retrain, repeat=5)
-    X2, Y2 = updated.training_set()
-    t_refit, _ = timed(lambda: Falkon(cfg.sigma, penalty=cfg.penalty, maxiter=50,
-                                      solver="gram").fit(X2, Y2, centers=det.basis_.centers))
-    print(f"add 50 frames + retrain: {t_add * 1e3:.1f} ms (goal 50 ms; copy included); refit "
-          f"from scratch {t_refit * 1e3:.0f} ms (ratio {t_add / t_refit:.3f})")
+        t_add, updated = timed(add_and_retrain, repeat=5)
+        X2, Y2 = updated.training_set()
+        t_refit, _ = timed(lambda X2=X2, Y2=Y2: Falkon(
+            cfg.sigma, penalty=cfg.penalty, maxiter=50, solver="gram").fit(
+                X2, Y2, centers=det.basis_.centers))
+        goal = " (goal 30 ms)" if count == 1 else ""
+        print(f"add {count} queried frame(s) + retrain: {t_add * 1e3:.1f} ms{goal}, copy "
+              f"included; refit from scratch {t_refit * 1e3:.0f} ms "
+              f"(ratio {t_add / t_refit:.3f})")
 
     n = 200
     t_pred, _ = timed(lambda: [det.predict(stream, i) for i in range(n)], repeat=3)
@@ -108,7 +122,7 @@ def main() -> None:
     val_spot = OnTheSpot(feats["val"], scenario.val, det.basis_)
     t_val_spot, _ = timed(lambda: evaluate_detections(
         [det.predict(val_spot, i).as_dict() for i in range(len(val_spot))], gt))
-    print(f"val mAP of {len(val)} frames: {t_val * 1e3:.0f} ms (goal 50 ms), mAP "
+    print(f"val mAP of {len(val)} frames: {t_val * 1e3:.0f} ms (goal 25 ms), mAP "
           f"{metrics.map:.3f}; with kernel rows on the spot {t_val_spot * 1e3:.0f} ms "
           f"(ratio {t_val / t_val_spot:.3f})")
 

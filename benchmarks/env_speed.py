@@ -1,19 +1,21 @@
 """Steps per second of StreamLabelingEnv under a random policy, amortised over episodes.
 
-Runs ``--episodes`` whole episodes (retrains and CIV included) on a scenario (default
-``large-shift``) after the stream's kernel rows are computed (``env.precompute()``, timed
-apart: episodes otherwise compute them on a frame's first visit) and one warm-up episode
-(which fills the CIV cache: its time is printed separately). Reference in the same
-process: the skip-only policy (no retrains, no labels), the floor of the env's per-step
-cost. Goal: >= 500 steps/s. ``--window 300 --budget 10 --query-only`` measures the regime
-the learned agents train in (300-frame windows, no pseudo-labels, no CIV).
+Runs one warm-up episode (its time printed apart: it fills the CIV cache where CIV is on)
+and ``--episodes`` whole episodes (retrains, val mAP and the end-of-episode test report
+included) on a scenario (default ``large-shift``) with random valid actions. Making the env
+computes the seed's kernel rows once per seed (cached on disk and memory-mapped after).
+Reference in the same process: the skip-only policy (no retrains, no labels), the floor
+of the env's per-step cost. Goals: >= 1,000 steps/s for ``--window 300 --budget 10
+--query-only`` (the regime the learned agents train in: 300-frame windows, no pseudo-labels,
+no CIV) and >= 200 steps/s over the whole stream with CIV and pseudo-labels.
 
-    python benchmarks/env_speed.py [--scenario large-shift] [--episodes 2]
+    python benchmarks/env_speed.py [--scenario large-shift] [--episodes 2] [--query-only]
 """
 
 from __future__ import annotations
 
 import argparse
+import resource
 import time
 
 import gymnasium as gym
@@ -51,21 +53,22 @@ def main() -> None:
                    budget=args.budget, cross_validate=not args.query_only,
                    allow_pseudo_label=not args.query_only)
     print(f"make: {time.perf_counter() - start:.1f} s")
-    start = time.perf_counter()
-    env.unwrapped.precompute()
-    print(f"stream kernel rows: {time.perf_counter() - start:.1f} s")
     steps, seconds = run(env, "random", 0)
     print(f"warm-up episode: {steps} steps in {seconds:.1f} s ({steps / seconds:.0f} steps/s)")
+    rates = []
     total_steps = total_seconds = 0.0
     for k in range(args.episodes):
         steps, seconds = run(env, "random", k + 1)
+        rates.append(steps / seconds)
         total_steps += steps
         total_seconds += seconds
     rate = total_steps / total_seconds
     steps, seconds = run(env, "skip", 99)
     floor = steps / seconds
-    print(f"random policy: {rate:.0f} steps/s over {args.episodes} episodes (goal 500); "
-          f"skip-only {floor:.0f} steps/s (ratio {rate / floor:.2f})")
+    goal = 1000 if args.query_only else 200
+    print(f"random policy: {rate:.0f} steps/s over {args.episodes} episodes (goal {goal}; "
+          f"slowest episode {min(rates):.0f}); skip-only {floor:.0f} steps/s "
+          f"(ratio {rate / floor:.2f})")
     # where a step's time goes: a retrain pays the val mAP, every step a prediction
     u = env.unwrapped
     start = time.perf_counter()
@@ -76,7 +79,8 @@ def main() -> None:
     for i in range(100):
         u.detector.predict(u._stream, i)
     print(f"val mAP ({len(u._val)} frames): {val_ms:.0f} ms per retrain; predict one frame: "
-          f"{(time.perf_counter() - start) * 10:.1f} ms")
+          f"{(time.perf_counter() - start) * 10:.2f} ms; peak RSS "
+          f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GB")
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from reference import civ_reference
 
 from wsl_gym.data.boxes import box_iou
 from wsl_gym.detector import DetectorConfig, MinibootstrapConfig
@@ -81,6 +82,26 @@ def test_same_seed_same_result_with_and_without_the_cache(setting, tmp_path):
         np.testing.assert_allclose(a.consistency, other.consistency)
     assert fresh.validate(det, 1, frame, dets).score == a.score
     assert fresh.extractions == 5  # the second call was answered from memory
+
+
+def test_batched_trials_match_the_one_at_a_time_reference(setting, tmp_path):
+    """Planned trials, batched extraction and the caches give the straightforward path's
+    verdicts: the seed's confident detections on stream frames (threshold -0.2)."""
+    scenario, feats, det, extractor = setting
+    stream = det.bank(feats["stream"], scenario.stream)
+    civ = CrossImageValidator(extractor, scenario.labeled, CIVConfig(threshold=-0.2,
+                                                                     max_detections=2),
+                              tmp_path)
+    checked = 0
+    for i in range(0, len(stream), 3):
+        d = det.predict(stream, i)
+        frame = scenario.stream[i]
+        result = civ.validate(det, i, frame, d)
+        successes, consistency = civ_reference(civ, det, i, frame, d)
+        np.testing.assert_array_equal(result.successes, successes)
+        np.testing.assert_allclose(result.consistency, consistency, atol=1e-4)
+        checked += len(successes)
+    assert checked >= 15
 
 
 def test_only_confident_detections_are_checked(setting):

@@ -50,9 +50,7 @@ def test_registered_ids_pass_both_checkers(env_id, root):
 def test_same_seed_same_actions_same_everything(root):
     actions = [0, 1, 2, 0, 2, 1] * 6
     a = rollout(make(root), actions, seed=3)
-    precomputed = make(root)
-    precomputed.unwrapped.precompute()  # kernel rows up front: the same numbers
-    b = rollout(precomputed, actions, seed=3)
+    b = rollout(make(root), actions, seed=3)  # its kernel rows mapped from a's disk cache
     assert len(a) == len(b)
     for (oa, ra, ia), (ob, rb, ib) in zip(a, b, strict=True):
         np.testing.assert_array_equal(oa, ob)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from reference import top_detection_errors_loop
 
 from wsl_gym.metrics import top_detection_errors
 
@@ -68,3 +69,22 @@ def test_kinds_sum_to_the_judged_detections():
 def test_mismatched_lists_are_refused():
     with pytest.raises(ValueError, match="same images"):
         top_detection_errors([det([], [], [])], [])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_matches_a_one_detection_at_a_time_loop(seed):
+    """Random scenes with duplicates, near misses, difficult boxes and empty images:
+    the vectorised judge counts what a loop over the detections counts."""
+    rng = np.random.default_rng(seed)
+    truth, dets = [], []
+    for _ in range(30):
+        n = int(rng.integers(0, 5))
+        xy = rng.uniform(0, 100, (n, 2))
+        truth.append(gt(np.c_[xy, xy + rng.uniform(10, 40, (n, 2))], rng.integers(0, 3, n),
+                        rng.uniform(size=n) < 0.2))
+        m = int(rng.integers(0, 8))
+        near = truth[-1]["boxes"][rng.integers(0, max(n, 1), m)] if n else np.zeros((m, 4))
+        boxes = near + rng.normal(0, 6, (m, 4)) * (rng.uniform(size=(m, 1)) < 0.7)
+        boxes[:, 2:] = np.maximum(boxes[:, 2:], boxes[:, :2] + 1)
+        dets.append(det(boxes, rng.integers(0, 3, m), rng.uniform(size=m)))
+    assert top_detection_errors(dets, truth) == top_detection_errors_loop(dets, truth)

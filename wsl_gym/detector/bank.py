@@ -298,19 +298,6 @@ class FrameBank:
             for start in range(0, len(self), batch):
                 self._fill(np.arange(start, min(start + batch, len(self))), kernel, refine)
 
-    def kernel_rows_all(self) -> np.ndarray:
-        """All kernel rows ``(N, P, M)`` (zero past each frame's proposal count); call
-        :meth:`precompute` first."""
-        if not self._ready.all():
-            raise RuntimeError("call precompute() before kernel_rows_all()")
-        return self._kernel
-
-    def refine_features_all(self) -> np.ndarray:
-        """All refinement features ``(N, P, r)``; call :meth:`precompute` first."""
-        if not self._ready.all():
-            raise RuntimeError("call precompute() before refine_features_all()")
-        return self._refine
-
     def kernel_block(self, frames: np.ndarray) -> np.ndarray:
         """Kernel rows ``(F, P, M)`` of ``frames`` (a view when they are consecutive)."""
         self._fill(frames)

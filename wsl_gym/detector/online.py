@@ -48,6 +48,7 @@ from __future__ import annotations
 import copy as _copy
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -259,7 +260,7 @@ class OnlineDetector:
         Cholesky of the whitened ``G / n + lambda I`` shared by all classes, then
         ``alpha = T^{-1} beta`` (module docstring)."""
         n, lam = self.n_rows_, self.config.penalty
-        H = (self._gram + self._gram.T) / (2 * n)
+        H = self._gram / n  # the factorisation reads only its lower triangle
         H.diagonal().add_(lam)
         L, info = torch.linalg.cholesky_ex(H)
         if int(info) != 0:
@@ -365,11 +366,12 @@ class OnlineDetector:
 
     # --- prediction -------------------------------------------------------------------
 
-    def bank(self, features, frames) -> FrameBank:
-        """A :class:`FrameBank` of a split's cached features for this detector's basis."""
+    def bank(self, features, frames, cache: str | Path | None = None) -> FrameBank:
+        """A :class:`FrameBank` of a split's cached features for this detector's basis
+        (``cache``: where its kernel rows are kept on disk, see :class:`FrameBank`)."""
         self._check_fitted()
         return FrameBank(features, frames, self.basis_, self.config.negative_iou,
-                         self.config.refine_min_iou)
+                         self.config.refine_min_iou, cache)
 
     def scores(self, bank: FrameBank, i: int) -> np.ndarray:
         """Class scores ``(P_i, k)`` float32 of frame ``i``'s proposals."""

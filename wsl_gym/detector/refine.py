@@ -244,10 +244,11 @@ class BoxRefiner:
         return X[keep], encode_deltas(b[keep], g[keep]), lab[keep]
 
     def _add(self, X: np.ndarray, deltas: np.ndarray, lab: np.ndarray) -> BoxRefiner:
-        for c in np.unique(lab):
+        classes = np.unique(lab)
+        for c in classes:
             idx = np.flatnonzero(lab == c)
             self._merge(int(c), X[idx].astype(np.float64), deltas[idx])
-            self._solve(int(c))
+        self._solve(classes)
         return self
 
     def _merge(self, c: int, Xb: np.ndarray, Tb: np.ndarray) -> None:
@@ -272,32 +273,37 @@ class BoxRefiner:
         self.feature_scatter_[c] = Sxx
         self.cross_scatter_[c], self.target_scatter_[c] = Sxt, Stt
 
-    def _solve(self, c: int) -> None:
-        """``W = (S_xx + lambda I)^{-1} S_xt diag(1 / s)``, ``b = -W^T mu_x`` by Cholesky.
+    def _solve(self, classes: np.ndarray) -> None:
+        """``W = (S_xx + lambda I)^{-1} S_xt diag(1 / s)``, ``b = -W^T mu_x`` of these
+        classes, their Cholesky factorisations in one batched call.
 
         torch (MKL) rather than scipy: next to numpy's OpenBLAS threads, scipy's own
         OpenBLAS ran this factorisation 5x to 20x slower on a shared 2-core machine.
         """
-        n = int(self.n_pairs_[c])
-        std = np.maximum(np.sqrt(np.diag(self.target_scatter_[c]) / n), STD_FLOOR)
-        self.target_std_[c] = std
-        self.has_model_[c] = n >= self.min_pairs
-        if not self.has_model_[c]:
-            self.coef_[c], self.intercept_[c] = 0.0, 0.0
-            self._coef32[c], self._intercept32[c] = 0.0, 0.0
+        n = self.n_pairs_[classes]
+        std = np.maximum(np.sqrt(np.diagonal(self.target_scatter_[classes], axis1=1, axis2=2)
+                                 / n[:, None]), STD_FLOOR)
+        self.target_std_[classes] = std
+        self.has_model_[classes] = n >= self.min_pairs
+        idle = classes[n < self.min_pairs]
+        self.coef_[idle], self.intercept_[idle] = 0.0, 0.0
+        self._coef32[idle], self._intercept32[idle] = 0.0, 0.0
+        solve = n >= self.min_pairs
+        if not solve.any():
             return
-        A = torch.from_numpy(self.feature_scatter_[c].copy())
-        A.diagonal().add_(float(self.penalty))
+        fit, std = classes[solve], std[solve]
+        A = torch.from_numpy(np.stack([self.feature_scatter_[c] for c in fit]))
+        A.diagonal(dim1=1, dim2=2).add_(float(self.penalty))
         L, info = torch.linalg.cholesky_ex(A)
-        if int(info) != 0:
+        if bool((info != 0).any()):
+            c = int(fit[int(torch.nonzero(info)[0, 0])])
             raise np.linalg.LinAlgError(f"S_xx + penalty I of class {c} is not positive "
                                         f"definite (penalty = {self.penalty:g})")
-        rhs = torch.from_numpy(self.cross_scatter_[c] / std)
-        y = torch.linalg.solve_triangular(L, rhs, upper=False)
-        W = torch.linalg.solve_triangular(L.mT, y, upper=True).numpy()
-        self.coef_[c] = W
-        self.intercept_[c] = -self.feature_mean_[c] @ W
-        self._coef32[c], self._intercept32[c] = W, self.intercept_[c]
+        rhs = torch.from_numpy(self.cross_scatter_[fit] / std[:, None, :])
+        W = torch.cholesky_solve(rhs, L).numpy()
+        self.coef_[fit] = W
+        self.intercept_[fit] = -np.einsum("cd,cdk->ck", self.feature_mean_[fit], W)
+        self._coef32[fit], self._intercept32[fit] = W, self.intercept_[fit]
 
     def predict(self, features: ArrayLike, boxes: ArrayLike, labels: ArrayLike, *,
                 width: int | None = None, height: int | None = None) -> np.ndarray:
@@ -328,7 +334,7 @@ class BoxRefiner:
         deltas = np.zeros((len(boxes), 4))
         order = np.argsort(labels, kind="stable")
         classes, starts = np.unique(labels[order], return_index=True)
-        ends = np.append(starts[1:], len(order))
+        ends = np.append(starts[1:], len(order))[:len(starts)]
         single = X.dtype == np.float32
         for c, lo, hi in zip(classes, starts, ends, strict=True):
             if not self.has_model_[c]:

@@ -28,6 +28,7 @@ from wsl_gym._io import atomic_write_bytes, file_lock
 from wsl_gym.data import Scenario, load_scenario
 from wsl_gym.data.synthetic import make_scenario
 from wsl_gym.data.synthetic.presets import PRESETS
+from wsl_gym.detector.bank import FrameBank
 from wsl_gym.detector.online import MODEL_VERSION, DetectorConfig, OnlineDetector
 from wsl_gym.detector.protocol import seed_detector
 from wsl_gym.features.cache import SplitFeatures, load_features, prepare_features
@@ -56,11 +57,20 @@ def resolve_scenario(scenario: str | Path) -> Path:
 
 @dataclass
 class Assets:
-    """A scenario with its loaded features and its fitted seed detector."""
+    """A scenario with its loaded features and its fitted seed detector; ``cache`` is the
+    path prefix of the seed's per-split kernel-row caches (:meth:`bank`)."""
 
     scenario: Scenario
     features: dict[str, SplitFeatures]
     seed: OnlineDetector
+    cache: Path
+
+    def bank(self, split: str) -> FrameBank:
+        """The seed's :class:`~wsl_gym.detector.bank.FrameBank` of ``split``, its kernel
+        rows computed once per seed and memory-mapped from ``<cache>.<split>.*.npy``."""
+        bank = self.seed.bank(self.features[split], self.scenario.splits[split],
+                              cache=self.cache.with_name(f"{self.cache.name}.{split}"))
+        return bank.precompute()
 
 
 def load_assets(scenario: str | Path, config: DetectorConfig) -> Assets:
@@ -80,4 +90,4 @@ def load_assets(scenario: str | Path, config: DetectorConfig) -> Assets:
         else:
             detector = seed_detector(loaded, features, config)
             atomic_write_bytes(path, pickle.dumps(detector, protocol=pickle.HIGHEST_PROTOCOL))
-    return Assets(loaded, features, detector)
+    return Assets(loaded, features, detector, path.with_suffix(""))

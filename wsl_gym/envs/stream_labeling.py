@@ -210,11 +210,10 @@ class StreamLabelingEnv(gym.Env):
         assets = load_assets(self.scenario_arg, replace(cfg.detector, seed=cfg.seed))
         self.scenario = assets.scenario
         self.seed_detector = assets.seed
-        feats = assets.features
-        self._stream = self.seed_detector.bank(feats["stream"], self.scenario.stream)
-        self._val = self.seed_detector.bank(feats["val"], self.scenario.val)
-        self._test = self.seed_detector.bank(feats["test"], self.scenario.test)
-        self._image_features = np.asarray(feats["stream"].image_features, dtype=np.float32)
+        self._stream, self._val, self._test = (assets.bank(s) for s in ("stream", "val",
+                                                                         "test"))
+        self._image_features = np.asarray(assets.features["stream"].image_features,
+                                          dtype=np.float32)
         self._seed_map_val = self.seed_detector.evaluate(self._val).map
         self._range = self.config.stream_range or (0, len(self._stream))
         if self._range[1] > len(self._stream):
@@ -423,12 +422,6 @@ class StreamLabelingEnv(gym.Env):
             "pseudo_boxes_correct": self._pseudo_boxes_correct,
             "pseudo_objects": self._pseudo_objects,
         }
-
-    def precompute(self) -> StreamLabelingEnv:
-        """Compute the kernel rows of every stream frame now (~17 ms a frame, 1.2 MB each),
-        which episodes otherwise compute on a frame's first visit; returns ``self``."""
-        self._stream.precompute()
-        return self
 
     # --- views ------------------------------------------------------------------------
 

@@ -22,7 +22,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from wsl_gym.data.boxes import box_iou
+from wsl_gym.data.boxes import _iou
 
 KINDS = ("correct", "localisation", "confusion", "background", "ignored")
 
@@ -31,24 +31,56 @@ def top_detection_errors(detections: Sequence[Mapping[str, np.ndarray]],
                          ground_truth: Sequence[Mapping[str, np.ndarray]]) -> dict[str, int]:
     """Counts of each kind in :data:`KINDS` over every class's top ``n_c`` detections,
     plus ``n_boxes`` (the sum of ``n_c``). Records hold ``boxes``, ``labels`` (and
-    ``scores`` for detections, ``difficult`` for ground truth), one per image."""
+    ``scores`` for detections, ``difficult`` for ground truth), one per image.
+
+    Judged class by class with array operations: the overlaps of a class's top
+    detections with every box of their images at once (ground truth padded per image)."""
     if len(detections) != len(ground_truth):
         raise ValueError(f"detections and ground_truth must list the same images (found "
                          f"{len(detections)} and {len(ground_truth)})")
     counts = {**dict.fromkeys(KINDS, 0), "n_boxes": 0}
-    labels = [np.asarray(g["labels"], dtype=np.int64) for g in ground_truth]
-    hard = [np.asarray(g["difficult"], dtype=bool) for g in ground_truth]
-    classes = np.unique(np.concatenate(labels)) if labels else np.array([], dtype=np.int64)
-    for c in classes:
-        n_c = int(sum(((lab == c) & ~h).sum() for lab, h in zip(labels, hard, strict=True)))
+    n_gt = [len(np.asarray(g["labels"])) for g in ground_truth]
+    width = max(n_gt, default=0)
+    boxes = np.zeros((len(ground_truth), max(width, 1), 4))
+    labels = np.full((len(ground_truth), max(width, 1)), -1, dtype=np.int64)
+    hard = np.zeros(labels.shape, dtype=bool)
+    for i, (g, n) in enumerate(zip(ground_truth, n_gt, strict=True)):
+        boxes[i, :n] = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)
+        labels[i, :n] = np.asarray(g["labels"], dtype=np.int64)
+        hard[i, :n] = np.asarray(g["difficult"], dtype=bool)
+    for c in np.unique(labels[labels >= 0]):
+        n_c = int(((labels == c) & ~hard).sum())
         counts["n_boxes"] += n_c
         image, box, score = _class_detections(detections, int(c))
-        order = np.argsort(-score, kind="stable")[:n_c]
-        taken = [np.zeros(len(lab), dtype=bool) for lab in labels]
-        for k in order:
-            i = image[k]
-            counts[_kind(box[k], int(c), ground_truth[i], labels[i], hard[i], taken[i])] += 1
+        top = np.argsort(-score, kind="stable")[:n_c]
+        for kind, n in zip(KINDS, _kinds(box[top], image[top], int(c), boxes, labels, hard),
+                           strict=True):
+            counts[kind] += n
     return counts
+
+
+def _kinds(box: np.ndarray, image: np.ndarray, c: int, boxes: np.ndarray,
+           labels: np.ndarray, hard: np.ndarray) -> list[int]:
+    """How many of these detections of class ``c`` (best first) are of each kind, in the
+    order of :data:`KINDS`; ``boxes``, ``labels`` (-1: padding), ``hard``: (N, G) per image."""
+    iou = _iou(box[:, None, :], boxes[image])
+    lab = labels[image]
+    same = lab == c
+    other = (lab >= 0) & ~same
+    j = np.where(same, iou, -1.0).argmax(1)
+    rows = np.arange(len(box))
+    best = np.where(same.any(1), iou[rows, j], -1.0)
+    on_box = best > 0.5
+    ignored = on_box & hard[image, j]
+    hit = np.flatnonzero(on_box & ~ignored)
+    first = np.unique(image[hit] * boxes.shape[1] + j[hit], return_index=True)[1]
+    correct = np.zeros(len(box), dtype=bool)
+    correct[hit[first]] = True  # the first (best) detection on each box; later ones duplicate
+    localisation = ~ignored & ~correct & (best >= 0.1)
+    confusion = ~ignored & ~correct & ~localisation & (np.where(other, iou, 0.0) >= 0.1).any(1)
+    background = ~(ignored | correct | localisation | confusion)
+    return [int(correct.sum()), int(localisation.sum()), int(confusion.sum()),
+            int(background.sum()), int(ignored.sum())]
 
 
 def _class_detections(detections, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -62,26 +94,3 @@ def _class_detections(detections, c: int) -> tuple[np.ndarray, np.ndarray, np.nd
     if not image:
         return np.zeros(0, int), np.zeros((0, 4)), np.zeros(0)
     return np.concatenate(image), np.concatenate(box), np.concatenate(score)
-
-
-def _kind(box: np.ndarray, c: int, gt: Mapping[str, np.ndarray], labels: np.ndarray,
-          hard: np.ndarray, taken: np.ndarray) -> str:
-    """The kind of one detection of class ``c``; marks the box it finds as taken."""
-    boxes = np.asarray(gt["boxes"], dtype=np.float64).reshape(-1, 4)
-    if not len(boxes):
-        return "background"
-    iou = box_iou(box[None], boxes)[0]
-    same = labels == c
-    if same.any():
-        j = int(np.flatnonzero(same)[np.argmax(iou[same])])
-        if iou[j] > 0.5:
-            if hard[j]:
-                return "ignored"
-            if not taken[j]:
-                taken[j] = True
-                return "correct"
-        if iou[j] >= 0.1:
-            return "localisation"
-    if (iou[~same] >= 0.1).any():
-        return "confusion"
-    return "background"

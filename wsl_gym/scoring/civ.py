@@ -41,7 +41,7 @@ from wsl_gym.data.scenario import Frame
 from wsl_gym.detector.bank import Detections
 from wsl_gym.detector.online import OnlineDetector
 
-__all__ = ["CIVConfig", "CIVResult", "CrossImageValidator", "paste"]
+__all__ = ["CIVConfig", "CIVResult", "CrossImageValidator", "paste", "paste_box"]
 
 
 @dataclass(frozen=True)
@@ -76,22 +76,48 @@ class CIVResult:
     passed: bool
 
 
-def paste(target: np.ndarray, crop: np.ndarray, rng: np.random.Generator,
-          min_size: float = 0.2, max_size: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
-    """``target`` with ``crop`` pasted (hard overwrite) at a random position; returns the
-    stitched image and the pasted box ``(4,)`` xyxy (VOC inclusive pixels)."""
-    H, W = target.shape[:2]
-    h, w = crop.shape[:2]
+def paste_box(target_shape: tuple[int, ...], crop_shape: tuple[int, ...],
+              rng: np.random.Generator, min_size: float = 0.2, max_size: float = 0.6
+              ) -> np.ndarray:
+    """Where :func:`paste` puts a crop of ``crop_shape`` into an image of ``target_shape``:
+    the pasted box ``(4,)`` xyxy (VOC inclusive pixels), drawn from ``rng`` as
+    :func:`paste` draws it (so planning a trial needs no pixels)."""
+    H, W = target_shape[:2]
+    h, w = crop_shape[:2]
     ratio = max(w / W, h / H)
     if ratio > max_size or ratio < min_size:
         f = max_size / ratio
         w, h = max(1, min(W, int(round(w * f)))), max(1, min(H, int(round(h * f))))
-        crop = cv2.resize(crop, (w, h), interpolation=cv2.INTER_LINEAR)
     x = int(rng.integers(0, W - w + 1))
     y = int(rng.integers(0, H - h + 1))
+    return np.array([x, y, x + w - 1, y + h - 1], dtype=np.float64)
+
+
+def paste(target: np.ndarray, crop: np.ndarray, rng: np.random.Generator,
+          min_size: float = 0.2, max_size: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
+    """``target`` with ``crop`` pasted (hard overwrite) at a random position; returns the
+    stitched image and the pasted box ``(4,)`` xyxy (VOC inclusive pixels)."""
+    box = paste_box(target.shape, crop.shape, rng, min_size, max_size)
+    x, y, x2, y2 = (int(v) for v in box)
+    w, h = x2 - x + 1, y2 - y + 1
+    if crop.shape[:2] != (h, w):
+        crop = cv2.resize(crop, (w, h), interpolation=cv2.INTER_LINEAR)
     out = target.copy()
     out[y:y + h, x:x + w] = crop
-    return out, np.array([x, y, x + w - 1, y + h - 1], dtype=np.float64)
+    return out, box
+
+
+@dataclass(frozen=True)
+class _Trial:
+    """One planned CIV trial: which detection, class, target frame, source pixel box and
+    pasted box, and the key of its stitched image."""
+
+    detection: int
+    label: int
+    target: Frame
+    source_box: tuple[int, int, int, int]
+    pasted: np.ndarray
+    key: str
 
 
 MEMORY_ENTRIES = 4000
@@ -138,30 +164,56 @@ class CrossImageValidator:
             self._images[path] = read_image(path)
         return self._images[path]
 
-    def _stitched_rois(self, detector: OnlineDetector, frame: Frame, box: np.ndarray,
-                       target: Frame, rng: np.random.Generator
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(pasted box, RoI boxes (P, 4), their kernel rows against ``detector``'s centres
-        (P, M) and refinement features (P, r)) of one trial."""
+    def _plan(self, frame: Frame, detection: int, c: int, box: np.ndarray, target: Frame,
+              rng: np.random.Generator) -> _Trial:
+        """A trial's draws and the key of its stitched image (no pixel work)."""
         x1, y1, x2, y2 = (int(v) for v in np.round(box))
-        source = self._image(frame.image_path)
         x1, y1 = max(x1, 0), max(y1, 0)
-        x2, y2 = min(x2, source.shape[1] - 1), min(y2, source.shape[0] - 1)
-        crop = source[y1:y2 + 1, x1:x2 + 1]
-        stitched, pasted = paste(self._image(target.image_path), crop, rng,
-                                 self.config.min_size, self.config.max_size)
+        x2, y2 = min(x2, frame.width - 1), min(y2, frame.height - 1)
+        pasted = paste_box((target.height, target.width), (y2 - y1 + 1, x2 - x1 + 1), rng,
+                           self.config.min_size, self.config.max_size)
         key = hashlib.sha256(repr((str(frame.image_path), (x1, y1, x2, y2),
                                    str(target.image_path), pasted.tolist())).encode()
                              ).hexdigest()[:32]
+        return _Trial(detection, c, target, (x1, y1, x2, y2), pasted, key)
+
+    def _stitch(self, frame: Frame, trial: _Trial) -> np.ndarray:
+        """The stitched image of a trial: the source crop pasted at its drawn box."""
+        x1, y1, x2, y2 = trial.source_box
+        crop = self._image(frame.image_path)[y1:y2 + 1, x1:x2 + 1]
+        px1, py1, px2, py2 = (int(v) for v in trial.pasted)
+        w, h = px2 - px1 + 1, py2 - py1 + 1
+        if crop.shape[:2] != (h, w):
+            crop = cv2.resize(crop, (w, h), interpolation=cv2.INTER_LINEAR)
+        out = self._image(trial.target.image_path).copy()
+        out[py1:py2 + 1, px1:px2 + 1] = crop
+        return out
+
+    def _scoring_rows(self, detector: OnlineDetector, frame: Frame, trials: list[_Trial]
+                      ) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Per stitched image of ``trials``: RoI boxes (P, 4), kernel rows against the
+        detector's centres (P, M) and refinement features (P, r). From memory, else from
+        the disk cache, else extracted, all missing images in one batch."""
         basis = detector.basis_
         if self._rows_basis is not basis:  # every copy and update of a seed shares its basis
             self._rows_basis, self._rows = basis, OrderedDict()
-        if key not in self._rows:
-            boxes, feats = self._load(key) or self._extract(key, stitched)
-            _bounded_put(self._rows, key, (boxes, basis.kernel_rows(feats),
-                                           basis.refine_features(feats)))
-        boxes, K, R = self._rows[key]
-        return pasted, boxes, K, R
+        missing = {t.key: t for t in trials if t.key not in self._rows}
+        found = {key: self._load(key) for key in missing}
+        todo = [t for key, t in missing.items() if found[key] is None]
+        if todo:
+            results = self.extractor.extract([self._stitch(frame, t) for t in todo])
+            self.extractions += len(todo)
+            for t, r in zip(todo, results, strict=True):
+                found[t.key] = self._save(t.key, r.boxes, r.roi_features.astype(np.float16))
+        if found:
+            feats = np.concatenate([f for _, f in found.values()])
+            K, R = basis.kernel_rows(feats), basis.refine_features(feats)
+            start = 0
+            for key, (boxes, f) in found.items():
+                stop = start + len(f)
+                _bounded_put(self._rows, key, (boxes, K[start:stop], R[start:stop]))
+                start = stop
+        return {t.key: self._rows[t.key] for t in trials}
 
     def _load(self, key: str) -> tuple[np.ndarray, np.ndarray] | None:
         if self.cache_dir is None:
@@ -172,10 +224,8 @@ class CrossImageValidator:
         with np.load(path) as data:
             return data["boxes"], data["features"]
 
-    def _extract(self, key: str, stitched: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        (result,) = self.extractor.extract([stitched])
-        self.extractions += 1
-        boxes, feats = result.boxes, result.roi_features.astype(np.float16)
+    def _save(self, key: str, boxes: np.ndarray, feats: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
         if self.cache_dir is not None:
             buf = io.BytesIO()
             np.savez(buf, boxes=boxes, features=feats)
@@ -189,28 +239,30 @@ class CrossImageValidator:
         confident = np.flatnonzero(detections.scores >= cfg.threshold)
         checked = confident[np.argsort(-detections.scores[confident], kind="stable")]
         checked = checked[:cfg.max_detections]
-        successes = np.zeros(len(checked), dtype=np.int64)
-        consistency = np.zeros(len(checked))
+        trials = []
         for k, d in enumerate(checked):
             c = int(detections.labels[d])
             box = detections.boxes[d]
             targets = self._targets(c)
             if not targets:
                 continue
-            seed = (cfg.seed, int(frame_index), c, *(int(v) for v in np.round(box)))
-            rng = np.random.default_rng(seed)
-            scores = []
+            rng = np.random.default_rng((cfg.seed, int(frame_index), c,
+                                         *(int(v) for v in np.round(box))))
             for _ in range(cfg.trials):
                 target = targets[int(rng.integers(len(targets)))]
-                pasted, boxes, K, R = self._stitched_rois(detector, frame, box, target, rng)
-                s = detector.score_rows(K)[:, c]
-                top = int(np.argmax(s))
-                refined = detector.refine(R[top:top + 1], boxes[top:top + 1], c, target.width,
-                                          target.height)
-                if s[top] > cfg.threshold and box_iou(refined, pasted[None])[0, 0] > cfg.iou:
-                    scores.append(float(s[top]))
-            successes[k] = len(scores)
-            consistency[k] = float(np.mean(scores)) if scores else 0.0
+                trials.append(self._plan(frame, k, c, box, target, rng))
+        rows = self._scoring_rows(detector, frame, trials)
+        scores: list[list[float]] = [[] for _ in checked]
+        for t in trials:
+            boxes, K, R = rows[t.key]
+            s = detector.score_rows(K)[:, t.label]
+            top = int(np.argmax(s))
+            refined = detector.refine(R[top:top + 1], boxes[top:top + 1], t.label,
+                                      t.target.width, t.target.height)
+            if s[top] > cfg.threshold and box_iou(refined, t.pasted[None])[0, 0] > cfg.iou:
+                scores[t.detection].append(float(s[top]))
+        successes = np.array([len(v) for v in scores], dtype=np.int64)
+        consistency = np.array([np.mean(v) if v else 0.0 for v in scores])
         passed = successes >= cfg.min_successes
         return CIVResult(checked, successes, consistency, passed,
                          float(consistency.mean()) if len(checked) else 0.0,
