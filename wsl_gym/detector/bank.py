@@ -239,7 +239,10 @@ class FrameBank:
 
     def _open_cache(self) -> tuple[np.ndarray, np.ndarray]:
         """The cached arrays, memory-mapped read-only, checked against this split."""
-        arrays = tuple(np.load(path, mmap_mode="r") for path in self._cache_paths())
+        # copy-on-write maps (never written): shared page cache, and torch takes them
+        # without its warning about read-only arrays; plain ndarray views index faster
+        arrays = tuple(np.load(path, mmap_mode="c").view(np.ndarray)
+                       for path in self._cache_paths())
         n, p = self.features.boxes.shape[:2]
         expected = ((n, p, self.basis.n_centers),
                     (n, p, self.basis.refine_dims(self.features.roi_features.shape[2])))
@@ -305,14 +308,12 @@ class FrameBank:
             return self._kernel[frames[0]:frames[-1] + 1]
         return self._kernel[frames]
 
-    def candidate_rows(self, frames: np.ndarray, rois: np.ndarray
-                       ) -> tuple[np.ndarray, np.ndarray]:
-        """Refinement features ``(F n, r)`` float32 and proposal boxes ``(F n, 4)``
-        float64 of proposals ``rois: (F, n)`` of ``frames: (F,)``."""
+    def refine_block(self, frames: np.ndarray) -> np.ndarray:
+        """Refinement features ``(F, P, r)`` of ``frames`` (a view when consecutive)."""
         self._fill(frames)
-        at = (frames[:, None], rois)
-        return (self._refine[at].reshape(rois.size, -1),
-                self.features.boxes[at].reshape(rois.size, 4).astype(np.float64))
+        if len(frames) and (np.diff(frames) == 1).all():
+            return self._refine[frames[0]:frames[-1] + 1]
+        return self._refine[frames]
 
     def kernel(self, i: int) -> np.ndarray:
         """Kernel rows ``(P_i, M)`` float32 of frame ``i``'s proposals."""

@@ -125,6 +125,11 @@ the seed's large-shift detections are still all correct (270 of 270 on every thi
 frame) while it misses 84% of the objects, and 12% of the stream frames pass CIV: the
 paper's regime. Measured per threshold in the README (``wsl-gym seed``)."""
 
+SCORE_BLOCK = 20
+"""Frames scored per product in :meth:`OnlineDetector.predict_many` (20 x 300 kernel rows,
+24 MB: blocks that stay in cache scored the 200 val frames in 17 ms against 28 ms for one
+product, on 2 threads)."""
+
 PCA_ROWS = 10_000
 """Seed rows (sampled) whose principal directions the refiner's projection keeps."""
 
@@ -260,13 +265,16 @@ class OnlineDetector:
         Cholesky of the whitened ``G / n + lambda I`` shared by all classes, then
         ``alpha = T^{-1} beta`` (module docstring)."""
         n, lam = self.n_rows_, self.config.penalty
-        H = self._gram / n  # the factorisation reads only its lower triangle
+        H = self._gram / n  # the factorisation reads only one triangle
         H.diagonal().add_(lam)
-        L, info = torch.linalg.cholesky_ex(H)
+        # the upper factor of a row-major matrix, and solves with it and its transpose
+        # view: LAPACK's own layout, 2x (factor) and 10x (solves) faster than the lower one
+        U, info = torch.linalg.cholesky_ex(H, upper=True)
         if int(info) != 0:
             raise np.linalg.LinAlgError(f"G / n + penalty I is not positive definite "
                                         f"(penalty = {lam:g}, {n} rows)")
-        beta = torch.cholesky_solve(self._rhs / n, L)
+        beta = torch.linalg.solve_triangular(U, torch.linalg.solve_triangular(
+            U.mT, self._rhs / n, upper=False), upper=True)
         alpha = torch.linalg.solve_triangular(self.basis_.T, beta, upper=True)
         self.alpha_ = alpha.numpy()
         # C order: numpy's matmul takes its slow, non-BLAS loop on a transposed operand
@@ -410,9 +418,11 @@ class OnlineDetector:
         product, their candidates refined and NMS-ed in one call each."""
         self._check_bank(bank)
         frames = np.asarray(frames, dtype=np.int64).reshape(-1)
-        K = bank.kernel_block(frames)
-        S = (K.reshape(-1, K.shape[2]) @ self._alpha32).reshape(len(frames), K.shape[1], -1)
-        return self._detect_frames(bank, frames, S, max_detections)
+        K = torch.from_numpy(bank.kernel_block(frames))
+        alpha = torch.from_numpy(self._alpha32)
+        S = torch.cat([block.reshape(-1, K.shape[2]) @ alpha for block in K.split(SCORE_BLOCK)])
+        return self._detect_frames(bank, frames, S.numpy().reshape(*K.shape[:2], -1),
+                                   max_detections)
 
     def _detect_frames(self, bank: FrameBank, frames: np.ndarray, S: np.ndarray,
                        max_detections: int | None = None) -> list[Detections]:
@@ -433,8 +443,11 @@ class OnlineDetector:
                else np.broadcast_to(np.arange(P * k), (F, n)))
         scores = np.take_along_axis(flat, top, axis=1).astype(np.float64)
         rois, labels = np.divmod(top, k)
-        R, B = bank.candidate_rows(frames, rois)
-        refined = self.refiner_.apply(R, B, labels.reshape(-1)).reshape(F, n, 4)
+        R = bank.refine_block(frames)
+        B = bank.features.boxes[frames[:, None], rois].reshape(F * n, 4).astype(np.float64)
+        refined = self.refiner_.apply(R.reshape(F * P, -1), B, labels.reshape(-1),
+                                      (rois + P * np.arange(F)[:, None]).reshape(-1))
+        refined = refined.reshape(F, n, 4)
         upper = bank.sizes[frames] - 1
         refined = np.clip(refined, 0.0, np.concatenate([upper, upper], 1)[:, None, :])
         valid = np.minimum(counts, n)

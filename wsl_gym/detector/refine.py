@@ -186,7 +186,7 @@ class BoxRefiner:
         self.target_std_ = np.ones((C, 4))
         self.coef_ = np.zeros((C, D, 4))
         self.intercept_ = np.zeros((C, 4))
-        self._coef32 = np.zeros((C, D, 4), dtype=np.float32)
+        self._stacked32 = np.zeros((D, 4 * C), dtype=np.float32)  # coef_ as (D, 4C)
         self._intercept32 = np.zeros((C, 4), dtype=np.float32)
 
     def fit(self, features: ArrayLike, boxes: ArrayLike, gt_boxes: ArrayLike,
@@ -287,23 +287,28 @@ class BoxRefiner:
         self.has_model_[classes] = n >= self.min_pairs
         idle = classes[n < self.min_pairs]
         self.coef_[idle], self.intercept_[idle] = 0.0, 0.0
-        self._coef32[idle], self._intercept32[idle] = 0.0, 0.0
+        self._intercept32[idle] = 0.0
+        for c in idle:
+            self._stacked32[:, 4 * c:4 * c + 4] = 0.0
         solve = n >= self.min_pairs
         if not solve.any():
             return
         fit, std = classes[solve], std[solve]
         A = torch.from_numpy(np.stack([self.feature_scatter_[c] for c in fit]))
         A.diagonal(dim1=1, dim2=2).add_(float(self.penalty))
-        L, info = torch.linalg.cholesky_ex(A)
+        U, info = torch.linalg.cholesky_ex(A, upper=True)  # LAPACK's layout: faster
         if bool((info != 0).any()):
             c = int(fit[int(torch.nonzero(info)[0, 0])])
             raise np.linalg.LinAlgError(f"S_xx + penalty I of class {c} is not positive "
                                         f"definite (penalty = {self.penalty:g})")
         rhs = torch.from_numpy(self.cross_scatter_[fit] / std[:, None, :])
-        W = torch.cholesky_solve(rhs, L).numpy()
+        y = torch.linalg.solve_triangular(U.mT, rhs, upper=False)
+        W = torch.linalg.solve_triangular(U, y, upper=True).numpy()
         self.coef_[fit] = W
         self.intercept_[fit] = -np.einsum("cd,cdk->ck", self.feature_mean_[fit], W)
-        self._coef32[fit], self._intercept32[fit] = W, self.intercept_[fit]
+        self._intercept32[fit] = self.intercept_[fit]
+        for c, w in zip(fit, W, strict=True):
+            self._stacked32[:, 4 * c:4 * c + 4] = w
 
     def predict(self, features: ArrayLike, boxes: ArrayLike, labels: ArrayLike, *,
                 width: int | None = None, height: int | None = None) -> np.ndarray:
@@ -326,24 +331,26 @@ class BoxRefiner:
         out = self.apply(X, b, lab)
         return out if width is None else clip_boxes(out, width, height)
 
-    def apply(self, X: np.ndarray, boxes: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    def apply(self, X: np.ndarray, boxes: np.ndarray, labels: np.ndarray,
+              rows: np.ndarray | None = None) -> np.ndarray:
         """:meth:`predict` without input checks, for callers whose arrays are already
-        valid (the detector's own): ``X: (n, D)`` float32 (multiplied in float32: the
-        deltas move by ~1e-7 relative) or float64, ``boxes: (n, 4)`` float64,
-        ``labels: (n,)`` int64."""
-        deltas = np.zeros((len(boxes), 4))
-        order = np.argsort(labels, kind="stable")
-        classes, starts = np.unique(labels[order], return_index=True)
-        ends = np.append(starts[1:], len(order))[:len(starts)]
-        single = X.dtype == np.float32
-        for c, lo, hi in zip(classes, starts, ends, strict=True):
-            if not self.has_model_[c]:
-                continue
-            idx = order[lo:hi]
-            W, b = (self._coef32[c], self._intercept32[c]) if single else (
-                self.coef_[c], self.intercept_[c])
-            u = X[idx].astype(W.dtype, copy=False) @ W + b
-            deltas[idx] = u * self.target_std_[c] + self.target_mean_[c]
+        valid (the detector's own): box ``j`` of ``boxes: (n, 4)`` float64 and class
+        ``labels[j]`` is moved by the features ``X[rows[j]]`` (``rows`` defaults to
+        ``0..n-1``; many boxes may share a row). ``X: (m, D)`` float32 is multiplied in
+        float32 (the deltas move by ~1e-7 relative), float64 in float64. Every class's
+        model is applied to every row in one product (``m x D x 4C``), then each box keeps
+        its class's deltas."""
+        C = self.n_classes_
+        if X.dtype == np.float32:
+            W, b = self._stacked32, self._intercept32.reshape(-1)
+        else:
+            W = self.coef_.transpose(1, 0, 2).reshape(self.n_features_in_, 4 * C)
+            b = self.intercept_.reshape(-1)
+            X = X.astype(np.float64, copy=False)
+        rows = np.arange(len(boxes)) if rows is None else rows
+        u = (torch.from_numpy(X) @ torch.from_numpy(W)).numpy().reshape(len(X), C, 4)
+        u = u[rows, labels] + b.reshape(C, 4)[labels]
+        deltas = u * self.target_std_[labels] + self.target_mean_[labels]
         out = decode_deltas(boxes, deltas)
         unchanged = ~self.has_model_[labels]
         out[unchanged] = boxes[unchanged]
@@ -351,8 +358,10 @@ class BoxRefiner:
 
     def __setstate__(self, state: dict) -> None:
         vars(self).update(state)
-        if "coef_" in state and "_coef32" not in state:  # pickled before apply() existed
-            self._coef32 = self.coef_.astype(np.float32)
+        if "coef_" in state and "_stacked32" not in state:  # pickled before apply() existed
+            C, D = self.coef_.shape[:2]
+            self._stacked32 = self.coef_.transpose(1, 0, 2).reshape(D, 4 * C).astype(
+                np.float32)
             self._intercept32 = self.intercept_.astype(np.float32)
 
     def copy(self) -> BoxRefiner:

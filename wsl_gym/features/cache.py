@@ -261,7 +261,9 @@ def load_features(
         if entry["input_hash"] != split_input_hash(scenario.splits[split], batch_size):
             raise CacheError(f"feature cache of split {split!r} in {root} is stale "
                              f"(images or boxes changed); {hint}")
-        arrays = {name: np.load(root / f"{split}.{name}.npy", mmap_mode="r" if mmap else None)
+        # plain ndarray views of the maps: np.memmap's own indexing is ~0.2 ms a call
+        arrays = {name: np.asarray(np.load(root / f"{split}.{name}.npy",
+                                           mmap_mode="r" if mmap else None)).view(np.ndarray)
                   for name in ARRAYS}
         out[split] = SplitFeatures(**arrays)
     return out
