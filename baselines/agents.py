@@ -180,6 +180,8 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True) -> dict:
         "config": asdict(config), "train_range": list(train_range),
         "validation_range": list(val_range), "train_seconds": seconds,
         "env_steps": int(model.num_timesteps),
+        # training env steps per second of learn(): updates and evaluations included
+        "env_steps_per_second": int(model.num_timesteps) / seconds,
         "observation_shape": list(envs.observation_space.shape),
         "evaluations": [{"timesteps": int(t), "mean_return": float(np.mean(r))}
                         for t, r in zip(evaluation.evaluations_timesteps,

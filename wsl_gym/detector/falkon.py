@@ -72,6 +72,7 @@ __all__ = [
     "conjugate_gradient",
     "falkon_solve",
     "precondition",
+    "rows_matmul",
     "solve_from_gram",
     "whiten",
 ]
@@ -300,6 +301,28 @@ def solve_from_gram(
     alpha, _ = falkon_solve(G.__matmul__, R.reshape(R.shape[0], -1), n, penalty, T, A,
                             maxiter, tol, alpha0)
     return alpha.reshape(R.shape)
+
+
+SMALL_ROWS = 300
+"""Products with at most this many rows (one frame's proposals) run in numpy, on its one
+BLAS thread (:mod:`wsl_gym._threads`): MKL's result for such a product changes in the last
+bits with torch's thread count, and a run must give the same numbers in a one-thread
+worker as in a two-thread process. Taller ones run in torch, in blocks."""
+
+BLOCK_ROWS = 6000
+"""Rows per torch product in :func:`rows_matmul` (24 MB of kernel rows: blocks that stay in
+cache scored the 200 val frames in 17-20 ms against 28 ms for one product, on 2 threads;
+their results do not depend on the thread count)."""
+
+
+def rows_matmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``A @ B`` for ``A: (n, d)`` and a small ``B: (d, k)`` of the same dtype, computed
+    the same way whatever torch's thread count (see :data:`SMALL_ROWS`)."""
+    if len(A) <= SMALL_ROWS:
+        return A @ B
+    B_t = torch.from_numpy(B)
+    return torch.cat([torch.from_numpy(A[s:s + BLOCK_ROWS]) @ B_t
+                      for s in range(0, len(A), BLOCK_ROWS)]).numpy()
 
 
 def whiten(K_nM: torch.Tensor, T: torch.Tensor) -> torch.Tensor:

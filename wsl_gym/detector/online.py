@@ -62,6 +62,7 @@ from wsl_gym.detector.falkon import (
     GaussianKernel,
     NotFittedError,
     _precondition,
+    rows_matmul,
     whiten,
 )
 from wsl_gym.detector.minibootstrap import MinibootstrapConfig
@@ -124,11 +125,6 @@ almost none of them. 0 is the +-1 least-squares classifier's own decision bounda
 the seed's large-shift detections are still all correct (270 of 270 on every third stream
 frame) while it misses 84% of the objects, and 12% of the stream frames pass CIV: the
 paper's regime. Measured per threshold in the README (``wsl-gym seed``)."""
-
-SCORE_BLOCK = 20
-"""Frames scored per product in :meth:`OnlineDetector.predict_many` (20 x 300 kernel rows,
-24 MB: blocks that stay in cache scored the 200 val frames in 17 ms against 28 ms for one
-product, on 2 threads)."""
 
 PCA_ROWS = 10_000
 """Seed rows (sampled) whose principal directions the refiner's projection keeps."""
@@ -286,7 +282,8 @@ class OnlineDetector:
             self._alpha32 = np.ascontiguousarray(self.alpha_, dtype=np.float32)
 
     def _max_score(self, K: np.ndarray) -> np.ndarray:
-        return (K @ self._alpha32).max(1, initial=-np.inf) if len(K) else np.zeros(0)
+        return (rows_matmul(K, self._alpha32).max(1, initial=-np.inf) if len(K)
+                else np.zeros(0))
 
     # --- updates ----------------------------------------------------------------------
 
@@ -384,12 +381,12 @@ class OnlineDetector:
     def scores(self, bank: FrameBank, i: int) -> np.ndarray:
         """Class scores ``(P_i, k)`` float32 of frame ``i``'s proposals."""
         self._check_bank(bank)
-        return bank.kernel(i) @ self._alpha32
+        return rows_matmul(bank.kernel(i), self._alpha32)
 
     def score_rows(self, kernel_rows: np.ndarray) -> np.ndarray:
         """Class scores ``(n, k)`` float32 from kernel rows ``(n, M)`` against ``basis_``."""
         self._check_fitted()
-        return kernel_rows @ self._alpha32
+        return rows_matmul(np.asarray(kernel_rows, dtype=np.float32), self._alpha32)
 
     def refine(self, refine_features: np.ndarray, boxes: np.ndarray, label: int, width: int,
                height: int) -> np.ndarray:
@@ -418,11 +415,9 @@ class OnlineDetector:
         product, their candidates refined and NMS-ed in one call each."""
         self._check_bank(bank)
         frames = np.asarray(frames, dtype=np.int64).reshape(-1)
-        K = torch.from_numpy(bank.kernel_block(frames))
-        alpha = torch.from_numpy(self._alpha32)
-        S = torch.cat([block.reshape(-1, K.shape[2]) @ alpha for block in K.split(SCORE_BLOCK)])
-        return self._detect_frames(bank, frames, S.numpy().reshape(*K.shape[:2], -1),
-                                   max_detections)
+        K = bank.kernel_block(frames)
+        S = rows_matmul(K.reshape(-1, K.shape[2]), self._alpha32)
+        return self._detect_frames(bank, frames, S.reshape(*K.shape[:2], -1), max_detections)
 
     def _detect_frames(self, bank: FrameBank, frames: np.ndarray, S: np.ndarray,
                        max_detections: int | None = None) -> list[Detections]:

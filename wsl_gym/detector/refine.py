@@ -70,7 +70,7 @@ from wsl_gym.data.boxes import (
     encode_deltas,
     paired_box_iou,
 )
-from wsl_gym.detector.falkon import NotFittedError
+from wsl_gym.detector.falkon import NotFittedError, rows_matmul
 
 __all__ = ["STD_FLOOR", "BoxRefiner", "NotFittedError"]
 
@@ -348,7 +348,7 @@ class BoxRefiner:
             b = self.intercept_.reshape(-1)
             X = X.astype(np.float64, copy=False)
         rows = np.arange(len(boxes)) if rows is None else rows
-        u = (torch.from_numpy(X) @ torch.from_numpy(W)).numpy().reshape(len(X), C, 4)
+        u = rows_matmul(X, W).reshape(len(X), C, 4)
         u = u[rows, labels] + b.reshape(C, 4)[labels]
         deltas = u * self.target_std_[labels] + self.target_mean_[labels]
         out = decode_deltas(boxes, deltas)
