@@ -54,7 +54,7 @@ class OnTheSpot(FrameBank):
                        dtype=np.float32)
         for f, i in enumerate(frames):
             X = self.proposals(int(i))[1]
-            out[f, :len(X)] = self.basis.kernel_rows(X)
+            out[f, :len(X)] = self.basis.phi(X)
         return out
 
     def candidate_rows(self, frames: np.ndarray, rois: np.ndarray

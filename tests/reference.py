@@ -12,15 +12,20 @@ def iou_loop(a: list[float], b: list[float]) -> float:
 
 def detect_reference(detector, bank, i: int):
     """A frame's detections the straightforward way (the detector before its batched fast
-    path): score its proposals, refine its best (proposal, class) pairs class by class
-    in float64, clip, per-class NMS."""
+    path): score its proposals from kernel rows made on the spot in float64 with
+    ``alpha``, refine its best (proposal, class) pairs class by class in float64, clip,
+    per-class NMS."""
     import numpy as np
 
     from wsl_gym.data.boxes import batched_nms, clip_boxes
     from wsl_gym.detector.bank import Detections
 
     cfg = detector.config
-    flat = (bank.kernel(i) @ detector.alpha_.astype(np.float32)).reshape(-1)
+    from wsl_gym.detector.falkon import GaussianKernel
+
+    X = detector.basis_.normalise(bank.proposals(i)[1]).astype(np.float64)
+    K = GaussianKernel(detector.config.sigma)(X, detector.basis_.centers)  # float64
+    flat = (K @ detector.alpha_).reshape(-1)
     n = min(cfg.candidates, len(flat))
     top = np.argpartition(-flat, n - 1)[:n] if n < len(flat) else np.arange(len(flat))
     scores = flat[top].astype(np.float64)
@@ -67,7 +72,7 @@ def civ_reference(validator, detector, frame_index: int, frame, detections):
                                      cfg.max_size)
             (r,) = validator.extractor.extract([stitched])
             feats = r.roi_features.astype(np.float16)
-            s = detector.score_rows(detector.basis_.kernel_rows(feats))[:, c]
+            s = detector.score_rows(detector.basis_.phi(feats))[:, c]
             top = int(np.argmax(s))
             refined = detector.refine(detector.basis_.refine_features(feats[top:top + 1]),
                                       r.boxes[top:top + 1], c, target.width, target.height)

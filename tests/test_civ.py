@@ -45,7 +45,7 @@ def _known_object(scenario, feats, det):
     """The labeled frame whose box the seed scores highest (from its cached feature)."""
     def score(i):
         frame = scenario.labeled[i]
-        return det.score_rows(det.basis_.kernel_rows(feats.gt(i)))[0, frame.labels[0]]
+        return det.score_rows(det.basis_.phi(feats.gt(i)))[0, frame.labels[0]]
 
     best = max(range(len(scenario.labeled)), key=score)
     return best, scenario.labeled[best]

@@ -58,7 +58,7 @@ def test_incremental_updates_equal_a_refit_from_scratch(seeded, stream):
         X, Y, centers=new.basis_.centers)
     probe = det.basis_.normalise(feats["val"].proposals(0)[2][:50])
     expected = ref.predict(probe)
-    got = new.basis_.kernel_rows_normalised(probe).astype(np.float64) @ new.alpha_
+    got = new.score_rows(new.basis_.phi_normalised(probe)).astype(np.float64)
     scale = np.abs(expected).max()
     np.testing.assert_allclose(got, expected, atol=1e-4 * scale)
     # the stored model is the refit's to rounding of the kernel rows (float32 vs float64)
@@ -98,7 +98,7 @@ def test_update_does_not_depend_on_the_order_of_frames(seeded, stream):
 def test_added_negatives_are_the_hard_ones_of_the_last_retrain(seeded, stream):
     _, _, det = seeded
     ex = stream.ground_truth(3)
-    scores = (ex.negative_rows(det.basis_) @ det.alpha_).max(1)
+    scores = det.score_rows(ex.negative_rows(det.basis_)).max(1)  # whitened rows
     new = det.copy().add(ex)
     assert new.n_negatives_ - det.n_negatives_ == int((scores > -0.7).sum())
     assert new.n_positives_ - det.n_positives_ == len(ex.positive_labels)

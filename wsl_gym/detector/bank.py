@@ -3,9 +3,11 @@
 :class:`FeatureBasis` is everything the seed fit freezes: the feature normalisation
 ``x <- (x - mu) * 20 / mean ||x - mu||``, the Nyström centres with FALKON's whitening
 ``T``, and the projection the box refiner works in. Because it never changes
-afterwards, the kernel rows ``k(x, centres)`` of a cached RoI are fixed for the detector's
-whole life (every copy, every update), so :class:`FrameBank` computes them once per frame,
-on first use, and keeps them: scoring a frame is then one ``(P, M) x (M, k)`` product.
+afterwards, the whitened kernel rows ``Phi = k(x, centres) T^{-1}`` of a cached RoI are
+fixed for the detector's whole life (every copy, every update), so :class:`FrameBank`
+computes them once per frame (or maps them from its disk cache) and keeps them: scoring a
+frame is then one ``(P, M) x (M, k)`` product with the detector's ``beta = T alpha``, and
+training on it adds ``Phi^T Phi`` to the Gram matrix with no solve.
 
 :class:`FrameExamples` is what one annotated frame teaches the detector (classifier
 positives and background candidates, box-refinement pairs), made by
@@ -24,7 +26,7 @@ import torch
 from wsl_gym._io import atomic_npy, file_lock
 from wsl_gym.data.boxes import as_boxes, box_iou
 from wsl_gym.data.scenario import Frame
-from wsl_gym.detector.falkon import GaussianKernel
+from wsl_gym.detector.falkon import GaussianKernel, whiten
 
 __all__ = ["Detections", "FeatureBasis", "FrameBank", "FrameExamples", "ground_truth_examples"]
 
@@ -78,15 +80,23 @@ class FeatureBasis:
         """``(X - mean) * scale`` as float32."""
         return (np.asarray(X, dtype=np.float32) - self.mean) * np.float32(self.scale)
 
-    def kernel_rows(self, X: np.ndarray) -> np.ndarray:
-        """``k(normalise(X), centers): (n, M)`` float32 for raw features ``X: (n, D)``."""
-        return self.kernel_rows_normalised(self.normalise(X))
+    def phi(self, X: np.ndarray) -> np.ndarray:
+        """Whitened kernel rows ``k(normalise(X), centers) T^{-1}: (n, M)`` float32 of raw
+        features ``X: (n, D)`` (:meth:`phi_normalised`)."""
+        return self.phi_normalised(self.normalise(X))
 
-    def kernel_rows_normalised(self, Xn: np.ndarray) -> np.ndarray:
-        """``k(Xn, centers): (n, M)`` float32 for already normalised ``Xn``."""
+    def phi_normalised(self, Xn: np.ndarray) -> np.ndarray:
+        """Whitened kernel rows ``Phi = k(Xn, centers) T^{-1}: (n, M)`` float32 of
+        normalised ``Xn``: the kernel block in float32, the triangular solve in float64.
+
+        Everything the detector scores or trains on is a ``Phi`` row (scores are
+        ``Phi beta``, the Gram matrix is ``Phi^T Phi``): its rows have norm <= 1, so their
+        float32 rounding moves a score by ~1e-6, where the same rounding of the raw kernel
+        rows, multiplied by ``alpha = T^{-1} beta`` (entries up to ~20), moved it by
+        ~2e-4 (measured on the large-shift val split)."""
         out = np.empty((len(Xn), self.n_centers), dtype=np.float32)
         for start, block in self.kernel.blocks(Xn, self.centers):
-            out[start:start + len(block)] = block.numpy()
+            out[start:start + len(block)] = whiten(block, self.T).numpy()
         return out
 
     def refine_dims(self, n_features: int) -> int:
@@ -129,14 +139,14 @@ class FrameExamples:
         """Kernel rows of ``positives`` against ``basis``'s centres."""
         if self.positive_kernel is not None and self.basis is basis:
             return self.positive_kernel
-        return basis.kernel_rows(self.positives)
+        return basis.phi(self.positives)
 
     def negative_rows(self, basis: FeatureBasis, rois: np.ndarray | None = None) -> np.ndarray:
         """Kernel rows of the background candidates (or of ``rois`` among them)."""
         rois = self.negative_rois if rois is None else rois
         if self.roi_kernel is not None and self.basis is basis:
             return self.roi_kernel[rois]
-        return basis.kernel_rows(self.roi_features[rois])
+        return basis.phi(self.roi_features[rois])
 
 
 def frame_examples(roi_boxes: np.ndarray, roi_features: np.ndarray, boxes: np.ndarray,
@@ -268,7 +278,7 @@ class FrameBank:
         refine = self._refine if refine is None else refine
         counts = self.counts[todo]
         X = np.concatenate([self.features.proposals(i)[2] for i in todo])
-        K = self.basis.kernel_rows(X)
+        K = self.basis.phi(X)
         R = self.basis.refine_features(X)
         offsets = np.concatenate([[0], np.cumsum(counts)])
         for i, lo, hi in zip(todo, offsets[:-1], offsets[1:], strict=True):
@@ -358,6 +368,6 @@ class FrameBank:
         ex = frame_examples(roi_boxes, X, boxes, labels, positives, ignore,
                             self.negative_iou, self.refine_min_iou)
         if positive_kernel is None:
-            positive_kernel = self.basis.kernel_rows(positives)
+            positive_kernel = self.basis.phi(positives)
         return replace(ex, basis=self.basis, positive_kernel=positive_kernel,
                        roi_kernel=self.kernel(i))

@@ -63,7 +63,6 @@ from wsl_gym.detector.falkon import (
     NotFittedError,
     _precondition,
     rows_matmul,
-    whiten,
 )
 from wsl_gym.detector.minibootstrap import MinibootstrapConfig
 from wsl_gym.detector.refine import BoxRefiner
@@ -71,7 +70,7 @@ from wsl_gym.metrics import DetectionMetrics, evaluate_detections
 
 __all__ = ["DETECTION_THRESHOLD", "MODEL_VERSION", "DetectorConfig", "OnlineDetector"]
 
-MODEL_VERSION = 1
+MODEL_VERSION = 2
 """Bumped whenever a change to this module changes the fitted model, so caches of pickled
 seed detectors (:mod:`wsl_gym.envs.assets`) are rebuilt."""
 
@@ -215,9 +214,9 @@ class OnlineDetector:
         self._gram = torch.zeros(M, M, dtype=torch.float64)
         self._rhs = torch.zeros(M, self.n_classes, dtype=torch.float64)
         self.n_rows_ = 0
-        K_pos = self.basis_.kernel_rows_normalised(Pn)
+        K_pos = self.basis_.phi_normalised(Pn)
         self._accumulate(K_pos, _targets(labels, 0, self.n_classes))
-        K_neg = self.basis_.kernel_rows_normalised(Nn)
+        K_neg = self.basis_.phi_normalised(Nn)
         kept = batches[0]
         self._accumulate(K_neg[kept], _targets(labels[:0], len(kept), self.n_classes))
         self._solve()
@@ -250,7 +249,7 @@ class OnlineDetector:
         """Add (``sign=-1``: remove) rows with kernel rows ``K`` and targets ``Y``."""
         if len(K) == 0:
             return
-        phi = whiten(torch.from_numpy(K).to(torch.float64), self.basis_.T)
+        phi = torch.from_numpy(K).to(torch.float64)  # whitened rows (FeatureBasis.phi)
         # new tensors, never in place: copies of this detector share the old ones
         self._gram = torch.addmm(self._gram, phi.T, phi, alpha=sign)
         self._rhs = torch.addmm(self._rhs, phi.T, torch.from_numpy(Y), alpha=sign)
@@ -273,16 +272,18 @@ class OnlineDetector:
             U.mT, self._rhs / n, upper=False), upper=True)
         alpha = torch.linalg.solve_triangular(self.basis_.T, beta, upper=True)
         self.alpha_ = alpha.numpy()
-        # C order: numpy's matmul takes its slow, non-BLAS loop on a transposed operand
-        self._alpha32 = np.ascontiguousarray(self.alpha_, dtype=np.float32)
+        # scores are Phi beta (FeatureBasis.phi); C order: numpy's matmul takes its slow,
+        # non-BLAS loop on a transposed operand
+        self._beta32 = np.ascontiguousarray(beta.numpy(), dtype=np.float32)
 
     def __setstate__(self, state: dict) -> None:
         vars(self).update(state)
-        if "alpha_" in state:  # pickles made before _solve kept C order
-            self._alpha32 = np.ascontiguousarray(self.alpha_, dtype=np.float32)
+        if "alpha_" in state and "_beta32" not in state:  # pickled before scores were Phi beta
+            beta = self.basis_.T @ torch.from_numpy(self.alpha_)
+            self._beta32 = np.ascontiguousarray(beta.numpy(), dtype=np.float32)
 
     def _max_score(self, K: np.ndarray) -> np.ndarray:
-        return (rows_matmul(K, self._alpha32).max(1, initial=-np.inf) if len(K)
+        return (rows_matmul(K, self._beta32).max(1, initial=-np.inf) if len(K)
                 else np.zeros(0))
 
     # --- updates ----------------------------------------------------------------------
@@ -381,12 +382,13 @@ class OnlineDetector:
     def scores(self, bank: FrameBank, i: int) -> np.ndarray:
         """Class scores ``(P_i, k)`` float32 of frame ``i``'s proposals."""
         self._check_bank(bank)
-        return rows_matmul(bank.kernel(i), self._alpha32)
+        return rows_matmul(bank.kernel(i), self._beta32)
 
-    def score_rows(self, kernel_rows: np.ndarray) -> np.ndarray:
-        """Class scores ``(n, k)`` float32 from kernel rows ``(n, M)`` against ``basis_``."""
+    def score_rows(self, phi: np.ndarray) -> np.ndarray:
+        """Class scores ``(n, k)`` float32 from whitened kernel rows ``phi: (n, M)``
+        (:meth:`~wsl_gym.detector.bank.FeatureBasis.phi`) against ``basis_``."""
         self._check_fitted()
-        return rows_matmul(np.asarray(kernel_rows, dtype=np.float32), self._alpha32)
+        return rows_matmul(np.asarray(phi, dtype=np.float32), self._beta32)
 
     def refine(self, refine_features: np.ndarray, boxes: np.ndarray, label: int, width: int,
                height: int) -> np.ndarray:
@@ -416,7 +418,7 @@ class OnlineDetector:
         self._check_bank(bank)
         frames = np.asarray(frames, dtype=np.int64).reshape(-1)
         K = bank.kernel_block(frames)
-        S = rows_matmul(K.reshape(-1, K.shape[2]), self._alpha32)
+        S = rows_matmul(K.reshape(-1, K.shape[2]), self._beta32)
         return self._detect_frames(bank, frames, S.reshape(*K.shape[:2], -1), max_detections)
 
     def _detect_frames(self, bank: FrameBank, frames: np.ndarray, S: np.ndarray,

@@ -207,7 +207,7 @@ class CrossImageValidator:
                 found[t.key] = self._save(t.key, r.boxes, r.roi_features.astype(np.float16))
         if found:
             feats = np.concatenate([f for _, f in found.values()])
-            K, R = basis.kernel_rows(feats), basis.refine_features(feats)
+            K, R = basis.phi(feats), basis.refine_features(feats)
             start = 0
             for key, (boxes, f) in found.items():
                 stop = start + len(f)
