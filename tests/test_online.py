@@ -206,6 +206,24 @@ def test_batched_prediction_matches_the_per_frame_reference(seeded, stream):
             np.testing.assert_array_equal(got.rois, batched[i].rois)
 
 
+def test_kernel_row_cache_is_written_once_and_mapped_after(seeded, tmp_path):
+    scenario, feats, det = seeded
+    plain = det.bank(feats["val"], scenario.val).precompute()
+    first = det.bank(feats["val"], scenario.val, cache=tmp_path / "seed.val").precompute()
+    assert sorted(p.name for p in tmp_path.glob("*.npy")) == ["seed.val.kernel.npy",
+                                                              "seed.val.refine.npy"]
+    again = det.bank(feats["val"], scenario.val, cache=tmp_path / "seed.val")
+    assert again._ready.all()  # mapped from disk, nothing computed
+    for bank in (first, again):
+        for i in (0, len(bank) - 1):
+            np.testing.assert_array_equal(bank.kernel(i), plain.kernel(i))
+            np.testing.assert_array_equal(bank.refine_features(i), plain.refine_features(i))
+    assert not list(tmp_path.glob(".*.tmp"))
+    other = seed_detector(scenario, feats, replace(CONFIG, n_centers=200))
+    with pytest.raises(ValueError, match="delete it to rebuild"):
+        other.bank(feats["val"], scenario.val, cache=tmp_path / "seed.val")
+
+
 def test_oracle_beats_the_seed_and_copies_are_independent(seeded, stream):
     scenario, feats, det = seeded
     test = det.bank(feats["test"], scenario.test)

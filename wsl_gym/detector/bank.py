@@ -304,12 +304,18 @@ class FrameBank:
 
     def _write_cache(self, batch: int) -> None:
         kernel_path, refine_path = self._cache_paths()
-        with atomic_npy(refine_path, self._refine.shape) as refine, \
-                atomic_npy(kernel_path, self._kernel.shape) as kernel:
-            done = self._ready.copy()
-            kernel[done], refine[done] = self._kernel[done], self._refine[done]
-            for start in range(0, len(self), batch):
-                self._fill(np.arange(start, min(start + batch, len(self))), kernel, refine)
+        done = self._ready.copy()
+        try:
+            # the kernel file, whose presence marks the cache, is renamed into place last
+            with atomic_npy(kernel_path, self._kernel.shape) as kernel, \
+                    atomic_npy(refine_path, self._refine.shape) as refine:
+                kernel[done], refine[done] = self._kernel[done], self._refine[done]
+                for start in range(0, len(self), batch):
+                    self._fill(np.arange(start, min(start + batch, len(self))), kernel,
+                               refine)
+        except BaseException:
+            self._ready[:] = done  # the rows filled went to the discarded files only
+            raise
 
     def kernel_block(self, frames: np.ndarray) -> np.ndarray:
         """Kernel rows ``(F, P, M)`` of ``frames`` (a view when they are consecutive)."""
