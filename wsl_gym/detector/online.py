@@ -245,15 +245,16 @@ class OnlineDetector:
         self._flush_pairs()
         return self
 
-    def _accumulate(self, K: np.ndarray, Y: np.ndarray, sign: float = 1.0) -> None:
-        """Add (``sign=-1``: remove) rows with kernel rows ``K`` and targets ``Y``."""
-        if len(K) == 0:
+    def _accumulate(self, Phi: np.ndarray, Y: np.ndarray, sign: float = 1.0) -> None:
+        """Add (``sign=-1``: remove) rows with whitened kernel rows ``Phi``
+        (:meth:`~wsl_gym.detector.bank.FeatureBasis.phi`) and targets ``Y``."""
+        if len(Phi) == 0:
             return
-        phi = torch.from_numpy(K).to(torch.float64)  # whitened rows (FeatureBasis.phi)
+        phi = torch.from_numpy(Phi).to(torch.float64)
         # new tensors, never in place: copies of this detector share the old ones
         self._gram = torch.addmm(self._gram, phi.T, phi, alpha=sign)
         self._rhs = torch.addmm(self._rhs, phi.T, torch.from_numpy(Y), alpha=sign)
-        self.n_rows_ += int(sign) * len(K)
+        self.n_rows_ += int(sign) * len(Phi)
 
     def _solve(self) -> None:
         """The exact solution of FALKON's Nyström problem on the accumulated system: one
