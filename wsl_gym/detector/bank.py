@@ -248,7 +248,7 @@ class FrameBank:
                 self.cache.with_name(self.cache.name + ".refine.npy"))
 
     def _open_cache(self) -> tuple[np.ndarray, np.ndarray]:
-        """The cached arrays, memory-mapped read-only, checked against this split."""
+        """The cached arrays, memory-mapped copy-on-write, checked against this split."""
         # copy-on-write maps (never written): shared page cache, and torch takes them
         # without its warning about read-only arrays; plain ndarray views index faster
         arrays = tuple(np.load(path, mmap_mode="c").view(np.ndarray)
@@ -292,8 +292,7 @@ class FrameBank:
         if self._ready.all():
             return self
         if self.cache is None:
-            for start in range(0, len(self), batch):
-                self._fill(np.arange(start, min(start + batch, len(self))))
+            self._fill_all(batch, self._kernel, self._refine)
             return self
         with file_lock(self.cache.with_name(self.cache.name + ".lock")):
             if not self._cache_paths()[0].exists():
@@ -310,26 +309,29 @@ class FrameBank:
             with atomic_npy(kernel_path, self._kernel.shape) as kernel, \
                     atomic_npy(refine_path, self._refine.shape) as refine:
                 kernel[done], refine[done] = self._kernel[done], self._refine[done]
-                for start in range(0, len(self), batch):
-                    self._fill(np.arange(start, min(start + batch, len(self))), kernel,
-                               refine)
+                self._fill_all(batch, kernel, refine)
         except BaseException:
             self._ready[:] = done  # the rows filled went to the discarded files only
             raise
 
+    def _fill_all(self, batch: int, kernel: np.ndarray, refine: np.ndarray) -> None:
+        """Fill every frame not ready yet into ``kernel`` and ``refine``, ``batch`` at a time."""
+        for start in range(0, len(self), batch):
+            self._fill(np.arange(start, min(start + batch, len(self))), kernel, refine)
+
     def kernel_block(self, frames: np.ndarray) -> np.ndarray:
         """Kernel rows ``(F, P, M)`` of ``frames`` (a view when they are consecutive)."""
-        self._fill(frames)
-        if len(frames) and (np.diff(frames) == 1).all():
-            return self._kernel[frames[0]:frames[-1] + 1]
-        return self._kernel[frames]
+        return self._block(self._kernel, frames)
 
     def refine_block(self, frames: np.ndarray) -> np.ndarray:
         """Refinement features ``(F, P, r)`` of ``frames`` (a view when consecutive)."""
+        return self._block(self._refine, frames)
+
+    def _block(self, array: np.ndarray, frames: np.ndarray) -> np.ndarray:
         self._fill(frames)
         if len(frames) and (np.diff(frames) == 1).all():
-            return self._refine[frames[0]:frames[-1] + 1]
-        return self._refine[frames]
+            return array[frames[0]:frames[-1] + 1]
+        return array[frames]
 
     def kernel(self, i: int) -> np.ndarray:
         """Kernel rows ``(P_i, M)`` float32 of frame ``i``'s proposals."""
