@@ -98,13 +98,19 @@ def paste(target: np.ndarray, crop: np.ndarray, rng: np.random.Generator,
     """``target`` with ``crop`` pasted (hard overwrite) at a random position; returns the
     stitched image and the pasted box ``(4,)`` xyxy (VOC inclusive pixels)."""
     box = paste_box(target.shape, crop.shape, rng, min_size, max_size)
+    return paste_at(target, crop, box), box
+
+
+def paste_at(target: np.ndarray, crop: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """A copy of ``target`` with ``crop`` resized to ``box`` (xyxy, inclusive pixels, from
+    :func:`paste_box`) and written over it there."""
     x, y, x2, y2 = (int(v) for v in box)
     w, h = x2 - x + 1, y2 - y + 1
     if crop.shape[:2] != (h, w):
         crop = cv2.resize(crop, (w, h), interpolation=cv2.INTER_LINEAR)
     out = target.copy()
     out[y:y + h, x:x + w] = crop
-    return out, box
+    return out
 
 
 @dataclass(frozen=True)
@@ -181,13 +187,7 @@ class CrossImageValidator:
         """The stitched image of a trial: the source crop pasted at its drawn box."""
         x1, y1, x2, y2 = trial.source_box
         crop = self._image(frame.image_path)[y1:y2 + 1, x1:x2 + 1]
-        px1, py1, px2, py2 = (int(v) for v in trial.pasted)
-        w, h = px2 - px1 + 1, py2 - py1 + 1
-        if crop.shape[:2] != (h, w):
-            crop = cv2.resize(crop, (w, h), interpolation=cv2.INTER_LINEAR)
-        out = self._image(trial.target.image_path).copy()
-        out[py1:py2 + 1, px1:px2 + 1] = crop
-        return out
+        return paste_at(self._image(trial.target.image_path), crop, trial.pasted)
 
     def _scoring_rows(self, detector: OnlineDetector, frame: Frame, trials: list[_Trial]
                       ) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
