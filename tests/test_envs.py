@@ -57,6 +57,21 @@ def test_same_seed_same_actions_same_everything(root):
         assert ra == rb and ia == ib
 
 
+def test_detections_are_those_of_the_current_model(root):
+    """The env predicts a retrain interval's frames in one batch (the seed's once for all
+    episodes): each step's detections are the current model's of that frame, bit for bit."""
+    env = make(root).unwrapped
+    rng = np.random.default_rng(0)
+    for seed in (0, 1):
+        env.reset(seed=seed)
+        terminated = False
+        while not terminated:
+            now = env.detector.predict(env._stream, int(env._frames[env._t]))
+            for key in ("boxes", "scores", "labels", "rois"):
+                np.testing.assert_array_equal(getattr(env._detections, key), getattr(now, key))
+            _, _, terminated, _, _ = env.step(int(rng.choice(np.flatnonzero(env.action_masks()))))
+
+
 def test_rewards_telescope_to_the_final_gain_minus_costs(root):
     env = make(root, label_cost=0.3, reward_scale=10.0)
     rng = np.random.default_rng(0)

@@ -187,7 +187,7 @@ def _by_pair(d):
 def test_batched_prediction_matches_the_per_frame_reference(seeded, stream):
     """predict / predict_many / predict_all (one product, one refinement, one compiled
     NMS for many frames) give the straightforward per-frame path's detections (float64
-    refinement, one frame at a time)."""
+    refinement, one frame at a time), and one frame has the same bits alone or batched."""
     _, _, det = seeded
     updated = _updated(det, stream, range(0, 30, 2))
     frames = np.array([5, 1, 17, 3, 3])
@@ -196,14 +196,17 @@ def test_batched_prediction_matches_the_per_frame_reference(seeded, stream):
         picked = d.predict_many(stream, frames)
         for i in range(len(stream)):
             ref = _by_pair(detect_reference(d, stream, i))
-            for got in (_by_pair(batched[i]), _by_pair(d.predict(stream, i))):
-                # float32 products of other shapes sum in another order (~1e-5 apart),
-                # which may swap two near-equal scores: compare the sets of detections
-                np.testing.assert_array_equal(got[0], ref[0])
-                np.testing.assert_allclose(got[1], ref[1], rtol=0, atol=1e-4)
-                np.testing.assert_allclose(got[2], ref[2], rtol=0, atol=1e-3)
+            alone = d.predict(stream, i)
+            for key in ("boxes", "scores", "labels", "rois"):
+                np.testing.assert_array_equal(getattr(batched[i], key), getattr(alone, key))
+            got = _by_pair(alone)
+            # the reference's float64 products sum in another order (~1e-5 apart), which
+            # may swap two near-equal scores: compare the sets of detections
+            np.testing.assert_array_equal(got[0], ref[0])
+            np.testing.assert_allclose(got[1], ref[1], rtol=0, atol=1e-4)
+            np.testing.assert_allclose(got[2], ref[2], rtol=0, atol=1e-3)
         for got, i in zip(picked, frames, strict=True):
-            np.testing.assert_array_equal(got.rois, batched[i].rois)
+            np.testing.assert_array_equal(got.boxes, batched[i].boxes)
 
 
 def test_kernel_row_cache_is_written_once_and_mapped_after(seeded, tmp_path):

@@ -303,26 +303,43 @@ def solve_from_gram(
     return alpha.reshape(R.shape)
 
 
-SMALL_ROWS = 300
-"""Products with at most this many rows (one frame's proposals) run in numpy, on its one
-BLAS thread (:mod:`wsl_gym._threads`): MKL's result for such a product changes in the last
-bits with torch's thread count, and a run must give the same numbers in a one-thread
-worker as in a two-thread process. Taller ones run in torch, in blocks."""
+SMALL_ROWS = 1024
+"""Products with fewer rows than this run on one torch thread: with two threads MKL splits
+a short product's sums (the last bits of up to ~380-row products change with the thread
+count), while a taller one is split by rows, each row summed alone. So a row's result is
+the same bits whatever the thread count and whichever rows share its product (a frame
+predicted alone or in a batch, in a one-thread worker or a two-thread process; tested)."""
 
 BLOCK_ROWS = 6000
 """Rows per torch product in :func:`rows_matmul` (24 MB of kernel rows: blocks that stay in
-cache scored the 200 val frames in 17-20 ms against 28 ms for one product, on 2 threads;
-their results do not depend on the thread count)."""
+cache scored the 200 val frames in 17-20 ms against 28 ms for one product, on 2 threads)."""
 
 
 def rows_matmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """``A @ B`` for ``A: (n, d)`` and a small ``B: (d, k)`` of the same dtype, computed
-    the same way whatever torch's thread count (see :data:`SMALL_ROWS`)."""
-    if len(A) <= SMALL_ROWS:
-        return A @ B
+    """``A @ B`` for ``A: (n, d)`` and a small ``B: (d, k)`` of the same dtype, in blocks of
+    :data:`BLOCK_ROWS` (a short tail joins the block before it); each row of the result has
+    the same bits however ``A`` is batched (see :data:`SMALL_ROWS`)."""
     B_t = torch.from_numpy(B)
-    return torch.cat([torch.from_numpy(A[s:s + BLOCK_ROWS]) @ B_t
-                      for s in range(0, len(A), BLOCK_ROWS)]).numpy()
+    bounds = list(range(0, len(A), BLOCK_ROWS)) + [len(A)]
+    if len(bounds) > 2 and bounds[-1] - bounds[-2] < SMALL_ROWS:
+        del bounds[-2]
+    if len(bounds) <= 2:
+        return _rows_product(A, B_t)
+    return np.concatenate([_rows_product(A[lo:hi], B_t)
+                           for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)])
+
+
+def _rows_product(A: np.ndarray, B_t: torch.Tensor) -> np.ndarray:
+    if len(A) >= SMALL_ROWS:
+        return (torch.from_numpy(A) @ B_t).numpy()
+    if len(A) == 1:  # a one-row product goes to MKL's gemv, whose sums differ: use gemm
+        return _rows_product(np.concatenate([A, A]), B_t)[:1]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return (torch.from_numpy(A) @ B_t).numpy()
+    finally:
+        torch.set_num_threads(threads)
 
 
 def whiten(K_nM: torch.Tensor, T: torch.Tensor) -> torch.Tensor:

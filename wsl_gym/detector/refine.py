@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import copy as _copy
 
+import numba
 import numpy as np
 import torch
 from numpy.typing import ArrayLike
@@ -70,7 +71,7 @@ from wsl_gym.data.boxes import (
     encode_deltas,
     paired_box_iou,
 )
-from wsl_gym.detector.falkon import NotFittedError, rows_matmul
+from wsl_gym.detector.falkon import NotFittedError
 
 __all__ = ["STD_FLOOR", "BoxRefiner", "NotFittedError"]
 
@@ -186,7 +187,7 @@ class BoxRefiner:
         self.target_std_ = np.ones((C, 4))
         self.coef_ = np.zeros((C, D, 4))
         self.intercept_ = np.zeros((C, 4))
-        self._stacked32 = np.zeros((D, 4 * C), dtype=np.float32)  # coef_ as (D, 4C)
+        self._coef32 = np.zeros((C, 4, D), dtype=np.float32)  # coef_ as (C, 4, D)
         self._intercept32 = np.zeros((C, 4), dtype=np.float32)
 
     def fit(self, features: ArrayLike, boxes: ArrayLike, gt_boxes: ArrayLike,
@@ -287,9 +288,7 @@ class BoxRefiner:
         self.has_model_[classes] = n >= self.min_pairs
         idle = classes[n < self.min_pairs]
         self.coef_[idle], self.intercept_[idle] = 0.0, 0.0
-        self._intercept32[idle] = 0.0
-        for c in idle:
-            self._stacked32[:, 4 * c:4 * c + 4] = 0.0
+        self._intercept32[idle], self._coef32[idle] = 0.0, 0.0
         solve = n >= self.min_pairs
         if not solve.any():
             return
@@ -307,8 +306,7 @@ class BoxRefiner:
         self.coef_[fit] = W
         self.intercept_[fit] = -np.einsum("cd,cdk->ck", self.feature_mean_[fit], W)
         self._intercept32[fit] = self.intercept_[fit]
-        for c, w in zip(fit, W, strict=True):
-            self._stacked32[:, 4 * c:4 * c + 4] = w
+        self._coef32[fit] = W.transpose(0, 2, 1)
 
     def predict(self, features: ArrayLike, boxes: ArrayLike, labels: ArrayLike, *,
                 width: int | None = None, height: int | None = None) -> np.ndarray:
@@ -337,19 +335,17 @@ class BoxRefiner:
         valid (the detector's own): box ``j`` of ``boxes: (n, 4)`` float64 and class
         ``labels[j]`` is moved by the features ``X[rows[j]]`` (``rows`` defaults to
         ``0..n-1``; many boxes may share a row). ``X: (m, D)`` float32 is multiplied in
-        float32 (the deltas move by ~1e-7 relative), float64 in float64. Every class's
-        model is applied to every row in one product (``m x D x 4C``), then each box keeps
-        its class's deltas."""
-        C = self.n_classes_
+        float32 (the deltas move by ~1e-7 relative), float64 in float64. Each box costs its
+        own class's ``D x 4`` product only (one compiled loop), whatever else shares its
+        batch."""
         if X.dtype == np.float32:
-            W, b = self._stacked32, self._intercept32.reshape(-1)
+            W, b = self._coef32, self._intercept32
         else:
-            W = self.coef_.transpose(1, 0, 2).reshape(self.n_features_in_, 4 * C)
-            b = self.intercept_.reshape(-1)
+            W, b = np.ascontiguousarray(self.coef_.transpose(0, 2, 1)), self.intercept_
             X = X.astype(np.float64, copy=False)
         rows = np.arange(len(boxes)) if rows is None else rows
-        u = rows_matmul(X, W).reshape(len(X), C, 4)
-        u = u[rows, labels] + b.reshape(C, 4)[labels]
+        u = _class_products(X, np.asarray(rows, dtype=np.int64),
+                            np.asarray(labels, dtype=np.int64), W) + b[labels]
         deltas = u * self.target_std_[labels] + self.target_mean_[labels]
         out = decode_deltas(boxes, deltas)
         unchanged = ~self.has_model_[labels]
@@ -358,10 +354,9 @@ class BoxRefiner:
 
     def __setstate__(self, state: dict) -> None:
         vars(self).update(state)
-        if "coef_" in state and "_stacked32" not in state:  # pickled before apply() existed
-            C, D = self.coef_.shape[:2]
-            self._stacked32 = self.coef_.transpose(1, 0, 2).reshape(D, 4 * C).astype(
-                np.float32)
+        if "coef_" in state and "_coef32" not in state:  # pickled by an older version
+            self.__dict__.pop("_stacked32", None)
+            self._coef32 = self.coef_.transpose(0, 2, 1).astype(np.float32)
             self._intercept32 = self.intercept_.astype(np.float32)
 
     def copy(self) -> BoxRefiner:
@@ -377,3 +372,19 @@ class BoxRefiner:
             elif isinstance(value, list):
                 setattr(new, key, list(value))
         return new
+
+
+@numba.njit(cache=True, fastmath=True)
+def _class_products(X: np.ndarray, rows: np.ndarray, labels: np.ndarray,
+                    W: np.ndarray) -> np.ndarray:  # pragma: no cover
+    """``out[j] = W[labels[j]] @ X[rows[j]]: (n, 4)`` for ``W: (C, 4, D)``; each entry
+    is summed in the same order whatever the batch."""
+    out = np.zeros((len(rows), 4), dtype=X.dtype)
+    for j in range(len(rows)):
+        x, w = X[rows[j]], W[labels[j]]
+        for c in range(4):
+            total = out[j, c]
+            for q in range(len(x)):
+                total += x[q] * w[c, q]
+            out[j, c] = total
+    return out

@@ -15,6 +15,7 @@ from wsl_gym.data.boxes import box_iou
 from wsl_gym.data.images import read_image
 from wsl_gym.data.inspect import draw_boxes
 from wsl_gym.data.scenario import frame_annotations
+from wsl_gym.detector.bank import Detections
 from wsl_gym.detector.online import DETECTION_THRESHOLD, DetectorConfig
 from wsl_gym.envs.assets import load_assets
 from wsl_gym.metrics import evaluate_detections, top_detection_errors
@@ -222,6 +223,10 @@ class StreamLabelingEnv(gym.Env):
         self._civ = None
         self.detector = None
         self._episode = self.config
+        # the seed's detections of stream frames, the same in every episode (until its
+        # first retrain); then those of the current model, for its retrain interval
+        self._seed_detections: dict[int, Detections] = {}
+        self._model_detections: dict[int, Detections] = {}
 
     @property
     def civ(self) -> CrossImageValidator:
@@ -260,6 +265,8 @@ class StreamLabelingEnv(gym.Env):
         self._frames = np.arange(start, start + length)
         self._t = 0
         self.detector = self.seed_detector.copy()
+        self._retrained = False
+        self._model_detections = {}
         self._map_val = self._seed_map_val
         self._queries = 0
         self._pseudo = 0
@@ -275,7 +282,7 @@ class StreamLabelingEnv(gym.Env):
     def _observe(self) -> None:
         """Detections, CIV and the observation of the current frame."""
         i = int(self._frames[self._t])
-        det = self.detector.predict(self._stream, i)
+        det = self._frame_detections(self._t)
         self._detections = det
         thr = self.config.score_threshold
         confident = det.scores >= thr
@@ -308,6 +315,20 @@ class StreamLabelingEnv(gym.Env):
             (budget - self._queries) / budget if budget else 0.0, self._t / length,
         ], dtype=np.float32)
         self._obs = np.clip(obs, _LOW, _HIGH)
+
+    def _frame_detections(self, t: int) -> Detections:
+        """The current model's detections of the episode's frame ``t``. The model changes
+        only at a retrain, so the frames up to the next possible one are predicted in one
+        batch (the same bits as one by one: :func:`~wsl_gym.detector.falkon.rows_matmul`)."""
+        known = self._model_detections if self._retrained else self._seed_detections
+        i = int(self._frames[t])
+        if i not in known:
+            every = self.config.retrain_every
+            ahead = self._frames[t:min(len(self._frames), (t // every + 1) * every)]
+            todo = np.array([j for j in ahead if j not in known], dtype=np.int64)
+            known.update(zip(todo.tolist(), self.detector.predict_many(self._stream, todo),
+                             strict=True))
+        return known[i]
 
     @property
     def budget(self) -> int:
@@ -352,6 +373,7 @@ class StreamLabelingEnv(gym.Env):
         gain = 0.0
         if self._pending and (terminated or self._t % cfg.retrain_every == 0):
             self.detector.retrain()
+            self._retrained, self._model_detections = True, {}
             new = self.detector.evaluate(self._val).map
             gain, self._map_val = new - self._map_val, new
             self._pending = False
@@ -466,7 +488,8 @@ class StreamLabelingEnv(gym.Env):
     def __getstate__(self) -> dict:
         state = {k: v for k, v in vars(self).items()
                  if k not in ("_stream", "_val", "_test", "_civ", "_pool", "seed_detector",
-                              "scenario", "_image_features")}
+                              "scenario", "_image_features", "_seed_detections",
+                              "_model_detections")}
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -484,4 +507,5 @@ class StreamLabelingEnv(gym.Env):
 _EPISODE_KEYS = ("_episode", "_frames", "_t", "_map_val", "_queries", "_pseudo", "_negatives",
                  "_negatives_on_objects", "_negatives_near_objects", "_pseudo_boxes",
                  "_pseudo_boxes_correct", "_pseudo_objects", "_pending",
-                 "_last_query", "_queried_features", "_last_action", "_detections", "_obs")
+                 "_last_query", "_queried_features", "_last_action", "_detections", "_obs",
+                 "_retrained")
