@@ -90,7 +90,7 @@ from collections.abc import Mapping, Sequence  # noqa: E402
 import numpy as np  # noqa: E402
 
 from wsl_gym.data.boxes import box_iou  # noqa: E402
-from wsl_gym.metrics.errors import KINDS, _class_detections  # noqa: E402
+from wsl_gym.metrics.errors import KINDS  # noqa: E402
 
 
 def top_detection_errors_loop(detections: Sequence[Mapping[str, np.ndarray]],
@@ -115,6 +115,17 @@ def top_detection_errors_loop(detections: Sequence[Mapping[str, np.ndarray]],
             i = image[k]
             counts[_kind(box[k], int(c), ground_truth[i], labels[i], hard[i], taken[i])] += 1
     return counts
+
+
+def _class_detections(detections, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Image index, box and score of every detection of class ``c``, in image order."""
+    image, box, score = [np.zeros(0, int)], [np.zeros((0, 4))], [np.zeros(0)]
+    for i, d in enumerate(detections):
+        keep = np.asarray(d["labels"]) == c
+        image.append(np.full(int(keep.sum()), i))
+        box.append(np.asarray(d["boxes"], dtype=np.float64).reshape(-1, 4)[keep])
+        score.append(np.asarray(d["scores"], dtype=np.float64)[keep])
+    return np.concatenate(image), np.concatenate(box), np.concatenate(score)
 
 
 def _kind(box: np.ndarray, c: int, gt: Mapping[str, np.ndarray], labels: np.ndarray,

@@ -14,10 +14,10 @@ from threadpoolctl import threadpool_limits
 
 from wsl_gym.detector import Falkon, GaussianKernel
 from wsl_gym.detector.falkon import (
+    BLOCK_ROWS,
     NotFittedError,
     accumulate_gram,
     conjugate_gradient,
-    BLOCK_ROWS,
     precondition,
     rows_matmul,
     solve_from_gram,

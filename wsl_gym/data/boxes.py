@@ -143,8 +143,20 @@ def _greedy_batched_nms(b: np.ndarray, lab: np.ndarray, order: np.ndarray,
                         iou_threshold: float, limit: int,
                         keep: np.ndarray) -> int:  # pragma: no cover
     """Greedy per-label NMS over ``order`` (indices by descending score) into ``keep``;
-    returns how many were kept."""
+    returns how many were kept. A kept box is compared only with the later boxes of its
+    own label (``by_label``: positions grouped by label, in score order within each)."""
     n = len(order)
+    by_label = np.argsort(lab[order], kind="mergesort")
+    rank = np.empty(n, dtype=np.int64)  # where position p sits in by_label
+    group_end = np.empty(n, dtype=np.int64)  # where p's label group ends in by_label
+    start = 0
+    for r in range(n + 1):
+        if r == n or (r > start and lab[order[by_label[r]]] != lab[order[by_label[start]]]):
+            for g in range(start, r):
+                group_end[by_label[g]] = r
+            start = r
+        if r < n:
+            rank[by_label[r]] = r
     suppressed = np.zeros(n, dtype=np.bool_)
     kept = 0
     for p in range(n):
@@ -156,10 +168,11 @@ def _greedy_batched_nms(b: np.ndarray, lab: np.ndarray, order: np.ndarray,
         keep[kept] = i
         kept += 1
         area_i = (b[i, 2] - b[i, 0] + 1) * (b[i, 3] - b[i, 1] + 1)
-        for q in range(p + 1, n):
-            j = order[q]
-            if suppressed[q] or lab[j] != lab[i]:
+        for g in range(rank[p] + 1, group_end[p]):
+            q = by_label[g]
+            if suppressed[q]:
                 continue
+            j = order[q]
             iw = max(min(b[i, 2], b[j, 2]) - max(b[i, 0], b[j, 0]) + 1, 0.0)
             ih = max(min(b[i, 3], b[j, 3]) - max(b[i, 1], b[j, 1]) + 1, 0.0)
             inter = iw * ih

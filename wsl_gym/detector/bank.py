@@ -17,6 +17,7 @@ positives and background candidates, box-refinement pairs), made by
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -25,8 +26,9 @@ import torch
 
 from wsl_gym._io import atomic_npy, file_lock
 from wsl_gym.data.boxes import as_boxes, box_iou
-from wsl_gym.data.scenario import Frame
+from wsl_gym.data.scenario import Frame, frame_annotations
 from wsl_gym.detector.falkon import GaussianKernel, whiten
+from wsl_gym.metrics.voc import StackedBoxes, stack_records
 
 __all__ = ["Detections", "FeatureBasis", "FrameBank", "FrameExamples", "ground_truth_examples"]
 
@@ -227,6 +229,7 @@ class FrameBank:
         self.negative_iou = negative_iou
         self.refine_min_iou = refine_min_iou
         self.cache = None if cache is None else Path(cache)
+        self._ground_truth: dict[int, FrameExamples] = {}
         n, p = features.boxes.shape[:2]
         self.counts = np.asarray(features.num_proposals, dtype=np.int64)
         self.sizes = np.array([[f.width, f.height] for f in self.frames],
@@ -242,6 +245,11 @@ class FrameBank:
 
     def __len__(self) -> int:
         return len(self.frames)
+
+    @functools.cached_property
+    def annotations(self) -> StackedBoxes:
+        """The frames' ground truth as the metrics take it (validated once)."""
+        return stack_records(frame_annotations(self.frames), "annotations", "difficult")
 
     def _cache_paths(self) -> tuple[Path, Path]:
         return (self.cache.with_name(self.cache.name + ".kernel.npy"),
@@ -352,12 +360,15 @@ class FrameBank:
 
     def ground_truth(self, i: int) -> FrameExamples:
         """Examples of frame ``i`` with its ground truth (a query): positives are the
-        cached features of its non-difficult boxes."""
+        cached features of its non-difficult boxes. Made once per frame and kept (a frame
+        is queried in many episodes)."""
         i = self._check_index(i)
-        frame = self.frames[i]
-        positives = _checked_gt(self.features, i, frame)[~frame.difficult]
-        return self._examples(i, frame.boxes, frame.labels, positives, frame.difficult,
-                              positive_kernel=None)
+        if i not in self._ground_truth:
+            frame = self.frames[i]
+            positives = _checked_gt(self.features, i, frame)[~frame.difficult]
+            self._ground_truth[i] = self._examples(i, frame.boxes, frame.labels, positives,
+                                                   frame.difficult, positive_kernel=None)
+        return self._ground_truth[i]
 
     def pseudo(self, i: int, detections: Detections, threshold: float = 0.5) -> FrameExamples:
         """Examples of frame ``i`` labelled with its detections scoring ``>= threshold``:

@@ -55,7 +55,6 @@ import numpy as np
 import torch
 
 from wsl_gym.data.boxes import clip_boxes, nms_per_image
-from wsl_gym.data.scenario import frame_annotations
 from wsl_gym.detector.bank import Detections, FeatureBasis, FrameBank, FrameExamples
 from wsl_gym.detector.falkon import (
     DEFAULT_JITTER,
@@ -66,7 +65,7 @@ from wsl_gym.detector.falkon import (
 )
 from wsl_gym.detector.minibootstrap import MinibootstrapConfig
 from wsl_gym.detector.refine import BoxRefiner
-from wsl_gym.metrics import DetectionMetrics, evaluate_detections
+from wsl_gym.metrics.voc import DetectionMetrics, StackedBoxes, evaluate_stacked
 
 __all__ = ["DETECTION_THRESHOLD", "MODEL_VERSION", "DetectorConfig", "OnlineDetector"]
 
@@ -416,6 +415,26 @@ class OnlineDetector:
                      max_detections: int | None = None) -> list[Detections]:
         """:meth:`predict` of several frames of ``bank``: their proposals scored in one
         product, their candidates refined and NMS-ed in one call each."""
+        flat, offsets = self._predict_flat(bank, frames, max_detections)
+        return [Detections(flat.boxes[lo:hi], flat.scores[lo:hi], flat.labels[lo:hi],
+                           flat.rois[lo:hi]) for lo, hi in zip(offsets[:-1], offsets[1:],
+                                                               strict=True)]
+
+    def predict_all(self, bank: FrameBank) -> list[Detections]:
+        """:meth:`predict` of every frame of ``bank``, scored in one product over the
+        whole split."""
+        return self.predict_many(bank, np.arange(len(bank)))
+
+    def predict_stacked(self, bank: FrameBank) -> StackedBoxes:
+        """:meth:`predict_all` as the metrics take it: every frame's detections
+        concatenated in frame order (:class:`~wsl_gym.metrics.voc.StackedBoxes`)."""
+        flat, offsets = self._predict_flat(bank, np.arange(len(bank)))
+        return StackedBoxes.from_arrays(flat.boxes, flat.labels, flat.scores, np.diff(offsets))
+
+    def _predict_flat(self, bank: FrameBank, frames: Sequence[int] | np.ndarray,
+                      max_detections: int | None = None) -> tuple[Detections, np.ndarray]:
+        """The detections of ``frames`` concatenated, and where each frame's start
+        (``offsets: (F + 1,)``)."""
         self._check_bank(bank)
         frames = np.asarray(frames, dtype=np.int64).reshape(-1)
         K = bank.kernel_block(frames)
@@ -423,11 +442,12 @@ class OnlineDetector:
         return self._detect_frames(bank, frames, S.reshape(*K.shape[:2], -1), max_detections)
 
     def _detect_frames(self, bank: FrameBank, frames: np.ndarray, S: np.ndarray,
-                       max_detections: int | None = None) -> list[Detections]:
+                       max_detections: int | None = None) -> tuple[Detections, np.ndarray]:
         """Detections of ``frames`` from their proposals' class scores ``S: (F, P, k)``
         (rows past a frame's proposal count are ignored): the ``candidates`` best
         (proposal, class) pairs of each frame, refined by their class's regressor,
-        clipped, per-class NMS, at most ``max_detections``."""
+        clipped, per-class NMS, at most ``max_detections``; concatenated, with each
+        frame's first row in ``offsets: (F + 1,)``."""
         cfg = self.config
         limit = cfg.max_detections if max_detections is None else max_detections
         F, P, k = S.shape
@@ -450,19 +470,13 @@ class OnlineDetector:
         refined = np.clip(refined, 0.0, np.concatenate([upper, upper], 1)[:, None, :])
         valid = np.minimum(counts, n)
         keep, n_kept = nms_per_image(refined, scores, labels, valid, cfg.nms_iou, limit)
-        out = []
-        for f in range(F):
-            kf = keep[f, :n_kept[f]]
-            out.append(Detections(refined[f, kf], scores[f, kf], labels[f, kf], rois[f, kf]))
-        return out
-
-    def predict_all(self, bank: FrameBank) -> list[Detections]:
-        """:meth:`predict` of every frame of ``bank``, scored in one product over the
-        whole split."""
-        return self.predict_many(bank, np.arange(len(bank)))
+        frame, position = np.nonzero(np.arange(keep.shape[1])[None, :] < n_kept[:, None])
+        kept = keep[frame, position]
+        return (Detections(refined[frame, kept], scores[frame, kept], labels[frame, kept],
+                           rois[frame, kept]),
+                np.concatenate([[0], np.cumsum(n_kept)]))
 
     def evaluate(self, bank: FrameBank, use_07_metric: bool = True) -> DetectionMetrics:
         """VOC mAP at IoU 0.5 of this detector on every frame of ``bank``."""
-        dets = [d.as_dict() for d in self.predict_all(bank)]
-        return evaluate_detections(dets, frame_annotations(bank.frames),
-                                   use_07_metric=use_07_metric)
+        return evaluate_stacked(self.predict_stacked(bank), bank.annotations,
+                                use_07_metric=use_07_metric)

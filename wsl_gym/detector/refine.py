@@ -382,9 +382,11 @@ def _class_products(X: np.ndarray, rows: np.ndarray, labels: np.ndarray,
     out = np.zeros((len(rows), 4), dtype=X.dtype)
     for j in range(len(rows)):
         x, w = X[rows[j]], W[labels[j]]
-        for c in range(4):
-            total = out[j, c]
-            for q in range(len(x)):
-                total += x[q] * w[c, q]
-            out[j, c] = total
+        u0, u1, u2, u3 = out[j, 0], out[j, 1], out[j, 2], out[j, 3]
+        for q in range(len(x)):  # one pass over the row, four sums
+            u0 += x[q] * w[0, q]
+            u1 += x[q] * w[1, q]
+            u2 += x[q] * w[2, q]
+            u3 += x[q] * w[3, q]
+        out[j, 0], out[j, 1], out[j, 2], out[j, 3] = u0, u1, u2, u3
     return out

@@ -14,11 +14,11 @@ from gymnasium import spaces
 from wsl_gym.data.boxes import box_iou
 from wsl_gym.data.images import read_image
 from wsl_gym.data.inspect import draw_boxes
-from wsl_gym.data.scenario import frame_annotations
 from wsl_gym.detector.bank import Detections
 from wsl_gym.detector.online import DETECTION_THRESHOLD, DetectorConfig
 from wsl_gym.envs.assets import load_assets
-from wsl_gym.metrics import evaluate_detections, top_detection_errors
+from wsl_gym.metrics.errors import stacked_top_detection_errors
+from wsl_gym.metrics.voc import evaluate_stacked
 from wsl_gym.scoring.civ import CIVConfig, CrossImageValidator
 
 __all__ = ["Action", "StreamLabelingConfig", "StreamLabelingEnv", "StreamPool"]
@@ -274,7 +274,9 @@ class StreamLabelingEnv(gym.Env):
         self._pseudo_boxes = self._pseudo_boxes_correct = self._pseudo_objects = 0
         self._pending = False
         self._last_query = -1
-        self._queried_features: list[np.ndarray] = []
+        # image features of the queried frames and their norms, for the novelty entry
+        self._queried_features = np.zeros((0, self._image_features.shape[1]), np.float32)
+        self._queried_norms = np.zeros(0, np.float32)
         self._last_action: int | None = None
         self._observe()
         return self._obs.copy(), self._info(0.0, False)
@@ -300,9 +302,9 @@ class StreamLabelingEnv(gym.Env):
         entropy = float(-(p * np.log(p)).sum() / np.log(5)) if len(p) else 0.0
         length = len(self._frames)
         x = self._image_features[i]
-        if self._queried_features:
-            Q = np.stack(self._queried_features)
-            sims = Q @ x / (np.linalg.norm(Q, axis=1) * np.linalg.norm(x) + 1e-12)
+        if len(self._queried_features):
+            sims = self._queried_features @ x / (self._queried_norms * np.linalg.norm(x)
+                                                 + 1e-12)
             novelty = 1.0 - float(sims.max())
         else:
             novelty = 1.0
@@ -357,7 +359,9 @@ class StreamLabelingEnv(gym.Env):
             self.detector.add(self._stream.ground_truth(i))
             self._queries += 1
             self._last_query = self._t
-            self._queried_features.append(self._image_features[i])
+            x = self._image_features[i]
+            self._queried_features = np.concatenate([self._queried_features, x[None]])
+            self._queried_norms = np.append(self._queried_norms, np.linalg.norm(x))
             self._pending = True
             reward -= cfg.label_cost
         elif action == Action.PSEUDO_LABEL:
@@ -388,10 +392,9 @@ class StreamLabelingEnv(gym.Env):
     def _test_report(self) -> dict:
         """The final model's test mAP and the kinds of its top test detections
         (:func:`wsl_gym.metrics.top_detection_errors`)."""
-        dets = [d.as_dict() for d in self.detector.predict_all(self._test)]
-        gt = frame_annotations(self._test.frames)
-        return {"map_test": evaluate_detections(dets, gt).map,
-                "test_errors": top_detection_errors(dets, gt)}
+        det, gt = self.detector.predict_stacked(self._test), self._test.annotations
+        return {"map_test": evaluate_stacked(det, gt).map,
+                "test_errors": stacked_top_detection_errors(det, gt)}
 
     def _count_pseudo_label_quality(self, i: int) -> None:
         """Diagnostics (never observed) of frame ``i``'s pseudo-label against its hidden
@@ -507,5 +510,5 @@ class StreamLabelingEnv(gym.Env):
 _EPISODE_KEYS = ("_episode", "_frames", "_t", "_map_val", "_queries", "_pseudo", "_negatives",
                  "_negatives_on_objects", "_negatives_near_objects", "_pseudo_boxes",
                  "_pseudo_boxes_correct", "_pseudo_objects", "_pending",
-                 "_last_query", "_queried_features", "_last_action", "_detections", "_obs",
+                 "_last_query", "_queried_features", "_queried_norms", "_last_action", "_detections", "_obs",
                  "_retrained")

@@ -23,6 +23,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from wsl_gym.data.boxes import _iou
+from wsl_gym.metrics.voc import StackedBoxes, stack_records
 
 KINDS = ("correct", "localisation", "confusion", "background", "ignored")
 
@@ -31,30 +32,38 @@ def top_detection_errors(detections: Sequence[Mapping[str, np.ndarray]],
                          ground_truth: Sequence[Mapping[str, np.ndarray]]) -> dict[str, int]:
     """Counts of each kind in :data:`KINDS` over every class's top ``n_c`` detections,
     plus ``n_boxes`` (the sum of ``n_c``). Records hold ``boxes``, ``labels`` (and
-    ``scores`` for detections, ``difficult`` for ground truth), one per image.
-
-    Judged class by class with array operations: the overlaps of a class's top
-    detections with every box of their images at once (ground truth padded per image)."""
+    ``scores`` for detections, optional ``difficult`` for ground truth), one per image."""
     if len(detections) != len(ground_truth):
         raise ValueError(f"detections and ground_truth must list the same images (found "
                          f"{len(detections)} and {len(ground_truth)})")
+    return stacked_top_detection_errors(stack_records(detections, "detections", "scores"),
+                                        stack_records(ground_truth, "ground_truth",
+                                                      "difficult"))
+
+
+def stacked_top_detection_errors(det: StackedBoxes, gt: StackedBoxes) -> dict[str, int]:
+    """:func:`top_detection_errors` of stacked records (the same images in the same
+    order), judged class by class with array operations: the overlaps of a class's top
+    detections with every box of their images at once (ground truth padded per image)."""
+    if det.n_images != gt.n_images:
+        raise ValueError(f"detections and ground_truth must list the same images (found "
+                         f"{det.n_images} and {gt.n_images})")
     counts = {**dict.fromkeys(KINDS, 0), "n_boxes": 0}
-    n_gt = [len(np.asarray(g["labels"])) for g in ground_truth]
-    width = max(n_gt, default=0)
-    boxes = np.zeros((len(ground_truth), max(width, 1), 4))
-    labels = np.full((len(ground_truth), max(width, 1)), -1, dtype=np.int64)
+    width = max(int(np.diff(gt.offsets).max(initial=0)), 1)
+    boxes = np.zeros((gt.n_images, width, 4))
+    labels = np.full((gt.n_images, width), -1, dtype=np.int64)
     hard = np.zeros(labels.shape, dtype=bool)
-    for i, (g, n) in enumerate(zip(ground_truth, n_gt, strict=True)):
-        boxes[i, :n] = np.asarray(g["boxes"], dtype=np.float64).reshape(-1, 4)
-        labels[i, :n] = np.asarray(g["labels"], dtype=np.int64)
-        hard[i, :n] = np.asarray(g["difficult"], dtype=bool)
-    for c in np.unique(labels[labels >= 0]):
-        n_c = int(((labels == c) & ~hard).sum())
+    column = np.arange(len(gt.labels)) - gt.offsets[gt.image]
+    boxes[gt.image, column] = gt.boxes
+    labels[gt.image, column] = gt.labels
+    hard[gt.image, column] = gt.extra
+    for c in np.unique(gt.labels):
+        n_c = int(((gt.labels == c) & ~gt.extra.astype(bool)).sum())
         counts["n_boxes"] += n_c
-        image, box, score = _class_detections(detections, int(c))
-        top = np.argsort(-score, kind="stable")[:n_c]
-        for kind, n in zip(KINDS, _kinds(box[top], image[top], int(c), boxes, labels, hard),
-                           strict=True):
+        mine = np.flatnonzero(det.labels == c)  # image order, then order within the image
+        top = mine[np.argsort(-det.extra[mine], kind="stable")[:n_c]]
+        for kind, n in zip(KINDS, _kinds(det.boxes[top], det.image[top], int(c), boxes,
+                                          labels, hard), strict=True):
             counts[kind] += n
     return counts
 
@@ -81,16 +90,3 @@ def _kinds(box: np.ndarray, image: np.ndarray, c: int, boxes: np.ndarray,
     background = ~(ignored | correct | localisation | confusion)
     return [int(correct.sum()), int(localisation.sum()), int(confusion.sum()),
             int(background.sum()), int(ignored.sum())]
-
-
-def _class_detections(detections, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Image index, box and score of every detection of class ``c``, in image order."""
-    image, box, score = [], [], []
-    for i, d in enumerate(detections):
-        keep = np.asarray(d["labels"]) == c
-        image.append(np.full(int(keep.sum()), i))
-        box.append(np.asarray(d["boxes"], dtype=np.float64).reshape(-1, 4)[keep])
-        score.append(np.asarray(d["scores"], dtype=np.float64)[keep])
-    if not image:
-        return np.zeros(0, int), np.zeros((0, 4)), np.zeros(0)
-    return np.concatenate(image), np.concatenate(box), np.concatenate(score)

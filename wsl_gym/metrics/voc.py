@@ -45,14 +45,31 @@ class DetectionMetrics:
 
 
 @dataclass(frozen=True)
-class _Stacked:
-    """The per-image arrays of one input list, concatenated in image order."""
+class StackedBoxes:
+    """One list of per-image records (detections or annotations), concatenated in image
+    order: what the metrics compute on. Build it with :func:`stack_records` (validated) or
+    :meth:`from_arrays` (trusted arrays, e.g. a detector's own)."""
 
     boxes: np.ndarray  # (N, 4) float64
     labels: np.ndarray  # (N,) int64
     image: np.ndarray  # (N,) int64, index of the image of each row
     extra: np.ndarray  # (N,) float64 scores or bool difficult flags
     offsets: np.ndarray  # (n_images + 1,) first row of each image
+
+    @classmethod
+    def from_arrays(cls, boxes: np.ndarray, labels: np.ndarray, extra: np.ndarray,
+                    counts: np.ndarray) -> StackedBoxes:
+        """Rows already in image order, ``counts[i]`` of them for image ``i``."""
+        counts = np.asarray(counts, dtype=np.int64)
+        return cls(boxes=np.asarray(boxes, dtype=np.float64).reshape(-1, 4),
+                   labels=np.asarray(labels, dtype=np.int64),
+                   image=np.repeat(np.arange(len(counts)), counts),
+                   extra=np.asarray(extra),
+                   offsets=np.concatenate([[0], np.cumsum(counts)]))
+
+    @property
+    def n_images(self) -> int:
+        return len(self.offsets) - 1
 
     def locate(self, row: int) -> tuple[int, int]:
         """(image index, index within the image) of a concatenated row."""
@@ -80,8 +97,10 @@ def _vector(record: object, where: str, key: str, n: int, kinds: str) -> np.ndar
     return values
 
 
-def _stack(records: Sequence[object], name: str, extra_key: str) -> _Stacked:
-    """Validate shapes and dtypes of every record and concatenate them."""
+def stack_records(records: Sequence[object], name: str, extra_key: str) -> StackedBoxes:
+    """Validate shapes and dtypes of every record and concatenate them: ``extra_key`` is
+    ``"scores"`` for detections, ``"difficult"`` for annotations (optional, default
+    False); errors name ``name[i]`` and the field."""
     boxes, labels, extras = [], [], []
     for i, record in enumerate(records):
         where = f"{name}[{i}]"
@@ -103,7 +122,7 @@ def _stack(records: Sequence[object], name: str, extra_key: str) -> _Stacked:
             extras.append(np.zeros(n, dtype=bool))
     counts = np.array([len(b) for b in boxes], dtype=np.int64)
     dtype = np.float64 if extra_key == "scores" else bool
-    return _Stacked(
+    return StackedBoxes(
         boxes=np.concatenate([np.zeros((0, 4)), *boxes]).astype(np.float64),
         labels=np.concatenate([np.zeros(0, np.int64), *labels]).astype(np.int64),
         image=np.repeat(np.arange(len(records)), counts),
@@ -112,7 +131,7 @@ def _stack(records: Sequence[object], name: str, extra_key: str) -> _Stacked:
     )
 
 
-def _check_values(det: _Stacked, gt: _Stacked) -> None:
+def _check_values(det: StackedBoxes, gt: StackedBoxes) -> None:
     """Reject NaN or inf detections and invalid ground-truth boxes, naming the image."""
     checks = (
         ("detections", "boxes", ~np.isfinite(det.boxes).all(axis=1), "NaN or inf"),
@@ -128,7 +147,7 @@ def _check_values(det: _Stacked, gt: _Stacked) -> None:
 
 
 def _best_match(
-    det: _Stacked, gt: _Stacked, keys: tuple[np.ndarray, np.ndarray]
+    det: StackedBoxes, gt: StackedBoxes, keys: tuple[np.ndarray, np.ndarray]
 ) -> tuple[np.ndarray, np.ndarray]:
     """For each detection: highest IoU with a box of its image and class, and that box.
 
@@ -193,12 +212,21 @@ def evaluate_detections(
     if len(detections) != len(annotations):
         raise ValueError("detections and annotations must have the same length "
                          f"(found {len(detections)} and {len(annotations)})")
+    det = stack_records(detections, "detections", "scores")
+    gt = stack_records(annotations, "annotations", "difficult")
+    _check_values(det, gt)
+    return evaluate_stacked(det, gt, iou_threshold, use_07_metric)
+
+
+def evaluate_stacked(det: StackedBoxes, gt: StackedBoxes, iou_threshold: float = 0.5,
+                     use_07_metric: bool = True) -> DetectionMetrics:
+    """:func:`evaluate_detections` of already stacked, valid detections and annotations
+    (the same images in the same order)."""
+    if det.n_images != gt.n_images:
+        raise ValueError(f"detections and annotations must cover the same images (found "
+                         f"{det.n_images} and {gt.n_images})")
     if not 0.0 <= iou_threshold <= 1.0:
         raise ValueError(f"iou_threshold must be in [0, 1], found {iou_threshold}")
-    det = _stack(detections, "detections", "scores")
-    gt = _stack(annotations, "annotations", "difficult")
-    _check_values(det, gt)
-
     classes = np.unique(np.concatenate([det.labels, gt.labels]))
     det_class = np.searchsorted(classes, det.labels)
     gt_class = np.searchsorted(classes, gt.labels)
