@@ -212,9 +212,33 @@ def encode_deltas(boxes: ArrayLike, targets: ArrayLike) -> np.ndarray:
 def decode_deltas(boxes: ArrayLike, deltas: ArrayLike) -> np.ndarray:
     """Inverse of `encode_deltas`: apply (N, 4) deltas to (N, 4) reference boxes; the log
     size ratios are clamped at log(1000 / 16) as in Faster R-CNN."""
-    cx, cy, w, h = _centres(as_boxes(boxes))
+    b = as_boxes(boxes)
     d = as_boxes(deltas, "deltas")
-    pcx, pcy = cx + d[:, 0] * w, cy + d[:, 1] * h
-    pw = w * np.exp(np.minimum(d[:, 2], _MAX_LOG_SCALE))
-    ph = h * np.exp(np.minimum(d[:, 3], _MAX_LOG_SCALE))
-    return np.stack([pcx - 0.5 * pw, pcy - 0.5 * ph, pcx + 0.5 * pw - 1, pcy + 0.5 * ph - 1], 1)
+    out = np.empty_like(b)
+    _decode_all(b, d, out)
+    return out
+
+
+@numba.njit(cache=True)
+def _decode_all(b: np.ndarray, d: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover
+    for i in range(len(b)):
+        decode_row(b[i], d[i, 0], d[i, 1], d[i, 2], d[i, 3], out[i])
+
+
+@numba.njit(cache=True, inline="always")
+def decode_row(box: np.ndarray, dx: float, dy: float, dw: float, dh: float,
+               out: np.ndarray) -> None:  # pragma: no cover
+    """One box of :func:`decode_deltas` into ``out: (4,)`` (compiled, for compiled
+    callers)."""
+    w = box[2] - box[0] + 1
+    h = box[3] - box[1] + 1
+    cx = box[0] + 0.5 * w + dx * w
+    cy = box[1] + 0.5 * h + dy * h
+    pw = w * np.exp(min(dw, _MAX_LOG_SCALE))
+    ph = h * np.exp(min(dh, _MAX_LOG_SCALE))
+    out[0] = cx - 0.5 * pw
+    out[1] = cy - 0.5 * ph
+    out[2] = cx + 0.5 * pw - 1
+    out[3] = cy + 0.5 * ph - 1
+
+

@@ -230,6 +230,7 @@ class FrameBank:
         self.refine_min_iou = refine_min_iou
         self.cache = None if cache is None else Path(cache)
         self._ground_truth: dict[int, FrameExamples] = {}
+        self._gt_kernel: np.ndarray | None = None
         n, p = features.boxes.shape[:2]
         self.counts = np.asarray(features.num_proposals, dtype=np.int64)
         self.sizes = np.array([[f.width, f.height] for f in self.frames],
@@ -361,13 +362,19 @@ class FrameBank:
     def ground_truth(self, i: int) -> FrameExamples:
         """Examples of frame ``i`` with its ground truth (a query): positives are the
         cached features of its non-difficult boxes. Made once per frame and kept (a frame
-        is queried in many episodes)."""
+        is queried in many episodes); the kernel rows of all the split's boxes are made
+        together on the first call."""
         i = self._check_index(i)
         if i not in self._ground_truth:
+            if self._gt_kernel is None:  # every box of the split in one batch, once
+                self._gt_kernel = self.basis.phi(self.features.gt_features)
             frame = self.frames[i]
-            positives = _checked_gt(self.features, i, frame)[~frame.difficult]
+            keep = ~frame.difficult
+            positives = _checked_gt(self.features, i, frame)[keep]
+            lo, hi = self.features.gt_offsets[i:i + 2]
             self._ground_truth[i] = self._examples(i, frame.boxes, frame.labels, positives,
-                                                   frame.difficult, positive_kernel=None)
+                                                   frame.difficult,
+                                                   self._gt_kernel[lo:hi][keep])
         return self._ground_truth[i]
 
     def pseudo(self, i: int, detections: Detections, threshold: float = 0.5) -> FrameExamples:

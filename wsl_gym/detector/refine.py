@@ -67,7 +67,7 @@ from wsl_gym.data.boxes import (
     as_boxes,
     box_xyxy_valid,
     clip_boxes,
-    decode_deltas,
+    decode_row,
     encode_deltas,
     paired_box_iou,
 )
@@ -344,13 +344,10 @@ class BoxRefiner:
             W, b = np.ascontiguousarray(self.coef_.transpose(0, 2, 1)), self.intercept_
             X = X.astype(np.float64, copy=False)
         rows = np.arange(len(boxes)) if rows is None else rows
-        u = _class_products(X, np.asarray(rows, dtype=np.int64),
-                            np.asarray(labels, dtype=np.int64), W) + b[labels]
-        deltas = u * self.target_std_[labels] + self.target_mean_[labels]
-        out = decode_deltas(boxes, deltas)
-        unchanged = ~self.has_model_[labels]
-        out[unchanged] = boxes[unchanged]
-        return out
+        return _refined_boxes(X, np.asarray(rows, dtype=np.int64),
+                              np.asarray(labels, dtype=np.int64), boxes, W,
+                              b.astype(np.float64), self.target_std_, self.target_mean_,
+                              self.has_model_)
 
     def __setstate__(self, state: dict) -> None:
         vars(self).update(state)
@@ -374,19 +371,28 @@ class BoxRefiner:
         return new
 
 
-@numba.njit(cache=True, fastmath=True)
-def _class_products(X: np.ndarray, rows: np.ndarray, labels: np.ndarray,
-                    W: np.ndarray) -> np.ndarray:  # pragma: no cover
-    """``out[j] = W[labels[j]] @ X[rows[j]]: (n, 4)`` for ``W: (C, 4, D)``; each entry
-    is summed in the same order whatever the batch."""
-    out = np.zeros((len(rows), 4), dtype=X.dtype)
+@numba.njit(cache=True, fastmath={"reassoc", "contract"})
+def _refined_boxes(X: np.ndarray, rows: np.ndarray, labels: np.ndarray, boxes: np.ndarray,
+                   W: np.ndarray, b: np.ndarray, std: np.ndarray, mean: np.ndarray,
+                   has_model: np.ndarray) -> np.ndarray:  # pragma: no cover
+    """Box ``j`` moved by its class's deltas ``(W[c] @ X[rows[j]] + b[c]) * std[c] +
+    mean[c]`` (``c = labels[j]``, ``W: (C, 4, D)``), unchanged without a model. Each
+    product is summed in the same order whatever the batch."""
+    out = boxes.copy()
+    zero = np.zeros(1, dtype=X.dtype)[0]  # the sums run in X's precision
     for j in range(len(rows)):
-        x, w = X[rows[j]], W[labels[j]]
-        u0, u1, u2, u3 = out[j, 0], out[j, 1], out[j, 2], out[j, 3]
+        c = labels[j]
+        if not has_model[c]:
+            continue
+        x, w = X[rows[j]], W[c]
+        u0 = u1 = u2 = u3 = zero
         for q in range(len(x)):  # one pass over the row, four sums
             u0 += x[q] * w[0, q]
             u1 += x[q] * w[1, q]
             u2 += x[q] * w[2, q]
             u3 += x[q] * w[3, q]
-        out[j, 0], out[j, 1], out[j, 2], out[j, 3] = u0, u1, u2, u3
+        decode_row(boxes[j], (u0 + b[c, 0]) * std[c, 0] + mean[c, 0],
+                   (u1 + b[c, 1]) * std[c, 1] + mean[c, 1],
+                   (u2 + b[c, 2]) * std[c, 2] + mean[c, 2],
+                   (u3 + b[c, 3]) * std[c, 3] + mean[c, 3], out[j])
     return out

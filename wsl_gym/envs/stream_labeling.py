@@ -510,5 +510,5 @@ class StreamLabelingEnv(gym.Env):
 _EPISODE_KEYS = ("_episode", "_frames", "_t", "_map_val", "_queries", "_pseudo", "_negatives",
                  "_negatives_on_objects", "_negatives_near_objects", "_pseudo_boxes",
                  "_pseudo_boxes_correct", "_pseudo_objects", "_pending",
-                 "_last_query", "_queried_features", "_queried_norms", "_last_action", "_detections", "_obs",
-                 "_retrained")
+                 "_last_query", "_queried_features", "_queried_norms", "_last_action",
+                 "_detections", "_obs", "_retrained")
