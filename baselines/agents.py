@@ -19,9 +19,10 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import torch
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecEnvWrapper
 
 import wsl_gym
 from baselines.evaluation import SB3Agent, run_record
@@ -112,6 +113,27 @@ def stream_split(scenario: str, train_share: float) -> tuple[tuple[int, int], tu
     return (0, cut), (cut, n)
 
 
+class CachedActionMasks(VecEnvWrapper):
+    """MaskablePPO's ``env_method("action_masks")`` answered from the ``action_mask`` of
+    the last step's (or reset's) infos: one round trip to the workers per step, not two."""
+
+    def reset(self) -> np.ndarray:
+        obs = self.venv.reset()
+        self._masks = [info["action_mask"] for info in self.venv.reset_infos]
+        return obs
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        self._masks = [(self.venv.reset_infos[k] if done else info)["action_mask"]
+                       for k, (done, info) in enumerate(zip(dones, infos, strict=True))]
+        return obs, rewards, dones, infos
+
+    def env_method(self, method_name: str, *args, indices=None, **kwargs) -> list:
+        if method_name == "action_masks" and not args and not kwargs:
+            return [self._masks[k] for k in self._get_indices(indices)]
+        return self.venv.env_method(method_name, *args, indices=indices, **kwargs)
+
+
 def make_vec_env(scenario: str, settings: dict, n_envs: int, seed: int,
                  threads: int | None = None, shaping: float = 0.0) -> VecEnv:
     """``n_envs`` monitored envs (``SubprocVecEnv`` when > 1), env ``k`` seeded ``seed + k``,
@@ -119,9 +141,8 @@ def make_vec_env(scenario: str, settings: dict, n_envs: int, seed: int,
     shaped by :class:`~wsl_gym.envs.PacingShaping` of weight ``shaping`` when > 0."""
     threads = threads or max(1, (os.cpu_count() or 1) // n_envs)
     fns = [_make_env(scenario, settings, seed + k, threads, shaping) for k in range(n_envs)]
-    if n_envs == 1:
-        return DummyVecEnv(fns)
-    return SubprocVecEnv(fns, start_method="forkserver")
+    venv = DummyVecEnv(fns) if n_envs == 1 else SubprocVecEnv(fns, start_method="forkserver")
+    return CachedActionMasks(venv)
 
 
 class _ProgressBar(BaseCallback):
@@ -169,9 +190,13 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True) -> dict:
     model = cls("MlpPolicy", envs, seed=config.seed, verbose=0, device="cpu",
                 **config.hyperparameters)
     start = time.perf_counter()
+    threads = torch.get_num_threads()
+    if config.n_envs > 1:  # the workers have the cores; the policy's small products
+        torch.set_num_threads(1)  # run faster on one thread anyway
     try:
         model.learn(config.timesteps, callback=callbacks)
     finally:
+        torch.set_num_threads(threads)
         envs.close()
         eval_env.close()
     seconds = time.perf_counter() - start

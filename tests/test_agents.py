@@ -6,11 +6,12 @@ from __future__ import annotations
 import json
 
 import gymnasium as gym
+import numpy as np
 import pytest
 from stable_baselines3 import PPO
 
 import wsl_gym
-from baselines.agents import TrainConfig, load_agent, stream_split, train
+from baselines.agents import TrainConfig, load_agent, make_vec_env, stream_split, train
 from baselines.benchmark import run_benchmark
 from wsl_gym.cli import main
 
@@ -78,6 +79,19 @@ def test_a_model_for_another_observation_size_is_refused(root, tmp_path):
         load_agent(path, env)
     with pytest.raises(FileNotFoundError, match="no model"):
         load_agent(tmp_path / "missing.zip", env)
+
+
+def test_cached_action_masks_are_the_envs_own_through_autoresets(root):
+    """MaskablePPO's masks come from the step infos: the same as asking each env."""
+    venv = make_vec_env(str(root), {"window": 6, "budget": 2, "cross_validate": False},
+                        n_envs=1, seed=0)
+    venv.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(20):  # three episodes and more
+        cached = venv.env_method("action_masks")
+        np.testing.assert_array_equal(cached, venv.venv.env_method("action_masks"))
+        venv.step(np.array([rng.choice(np.flatnonzero(cached[0]))]))
+    venv.close()
 
 
 def test_bad_training_settings_are_refused(root):

@@ -54,6 +54,7 @@ def test_same_seed_same_actions_same_everything(root):
     assert len(a) == len(b)
     for (oa, ra, ia), (ob, rb, ib) in zip(a, b, strict=True):
         np.testing.assert_array_equal(oa, ob)
+        np.testing.assert_array_equal(ia.pop("action_mask"), ib.pop("action_mask"))
         assert ra == rb and ia == ib
 
 
@@ -85,6 +86,16 @@ def test_rewards_telescope_to_the_final_gain_minus_costs(root):
     assert total == pytest.approx(expected, abs=1e-9)
     assert 0.0 <= info["map_test"] <= 1.0
     assert info["queries_used"] <= SETTINGS["budget"]
+
+
+def test_info_carries_the_next_action_mask(root):
+    env = make(root, budget=2)
+    _, info = env.reset(seed=0)
+    np.testing.assert_array_equal(info["action_mask"], [True, True, True])
+    for _ in range(2):
+        _, _, _, _, info = env.step(Action.QUERY)
+    np.testing.assert_array_equal(info["action_mask"], env.unwrapped.action_masks())
+    np.testing.assert_array_equal(info["action_mask"], [True, False, True])
 
 
 def test_budget_masks_and_invalid_queries(root):

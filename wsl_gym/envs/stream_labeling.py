@@ -173,7 +173,9 @@ class StreamLabelingEnv(gym.Env):
     with its 5 best detections >= ``score_threshold``, the CIV verdict, the last action and
     the budget spent.
 
-    **info** every step: ``frame_index``, ``map_val``, ``queries_used``, ``budget_left``,
+    **info** every step (and at reset): ``action_mask`` (``action_masks()`` for the
+    next step, Gymnasium's convention, so that vector envs need no extra call),
+    ``frame_index``, ``map_val``, ``queries_used``, ``budget_left``,
     ``pseudo_labeled``, ``ap_gain`` (the mAP part of this step's reward, unscaled),
     ``invalid_action``, ``civ_passed``, and diagnostics an agent must not use (they read
     the hidden ground truth), all counted over the pseudo-labels so far:
@@ -432,6 +434,7 @@ class StreamLabelingEnv(gym.Env):
     def _info(self, gain: float, invalid: bool) -> dict:
         t = min(self._t, len(self._frames) - 1)
         return {
+            "action_mask": self.action_masks(),
             "frame_index": int(self._frames[t]),
             "map_val": float(self._map_val),
             "queries_used": self._queries,
