@@ -46,6 +46,7 @@ def main() -> None:
     parser.add_argument("--window", type=int, default=None, help="frames per episode")
     parser.add_argument("--budget", type=int, default=20)
     parser.add_argument("--query-only", action="store_true", help="no pseudo-labels, no CIV")
+    parser.add_argument("--device", default="cpu", help="the env's device (cpu or cuda)")
     parser.add_argument("--no-test-report", action="store_true",
                         help="report_test=False (as training runs: no test mAP at episode end)")
     args = parser.parse_args()
@@ -53,7 +54,8 @@ def main() -> None:
     start = time.perf_counter()
     env = gym.make(wsl_gym.ENV_IDS[0], scenario=args.scenario, window=args.window,
                    budget=args.budget, cross_validate=not args.query_only,
-                   allow_pseudo_label=not args.query_only, report_test=not args.no_test_report)
+                   allow_pseudo_label=not args.query_only, report_test=not args.no_test_report,
+                   device=args.device)
     print(f"make: {time.perf_counter() - start:.1f} s")
     steps, seconds = run(env, "random", 0)
     print(f"warm-up episode: {steps} steps in {seconds:.1f} s ({steps / seconds:.0f} steps/s)")

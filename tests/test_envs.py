@@ -9,6 +9,7 @@ import pickle
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from gymnasium.utils.env_checker import check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
@@ -182,6 +183,9 @@ def test_bad_scenarios_are_named(tmp_path):
         gym.make(wsl_gym.ENV_IDS[0], scenario=broken)
     with pytest.raises(TypeError, match="unknown StreamLabelingEnv settings"):
         gym.make(wsl_gym.ENV_IDS[0], scenario=tmp_path, bugdet=3)
+    for device in ("gpu0", "tpu", *(() if torch.cuda.is_available() else ("cuda",))):
+        with pytest.raises(ValueError, match="device"):
+            gym.make(wsl_gym.ENV_IDS[0], scenario=tmp_path, device=device)
 
 
 def test_pickle_and_deepcopy_continue_the_same_episode(root):

@@ -247,6 +247,21 @@ def test_same_seed_same_model_other_seed_other_centres(tiny_features, seeded):
     assert not np.array_equal(other.basis_.centers, det.basis_.centers)
 
 
+def test_scores_on_a_device_copy_equal_the_host_products(seeded):
+    """The ``device`` path of a bank (its rows copied to the device once, indexed and
+    multiplied there) run on the CPU, against the host path; and kernel rows computed
+    with an explicit device equal the default ones."""
+    scenario, feats, det = seeded
+    bank = det.bank(feats["val"], scenario.val).precompute()
+    for frames in (np.arange(len(bank)), np.array([3, 0, 3])):
+        np.testing.assert_allclose(bank._device_scores(frames, det._beta32),
+                                   bank.scores_block(frames, det._beta32), rtol=0, atol=1e-5)
+    X = bank.proposals(0)[1]
+    np.testing.assert_array_equal(det.basis_.phi(X, "cpu"), det.basis_.phi(X))
+    with pytest.raises(ValueError, match="device"):
+        det.bank(feats["val"], scenario.val, device="nonsense")
+
+
 def test_bad_inputs_are_named(seeded, stream, tiny_features):
     scenario, feats, det = seeded
     with pytest.raises(NotFittedError):

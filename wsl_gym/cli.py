@@ -145,16 +145,20 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(args.threads)
     scenario = load_scenario(args.scenario_dir)
-    extractor = None
     if args.maskrcnn_weights is not None:
         from wsl_gym.features.maskrcnn import MaskRCNNConfig, MaskRCNNExtractor
 
-        extractor = MaskRCNNExtractor(MaskRCNNConfig(weights_path=str(args.maskrcnn_weights)))
+        extractor = MaskRCNNExtractor(MaskRCNNConfig(weights_path=str(args.maskrcnn_weights)),
+                                      device=args.device)
+    else:
+        from wsl_gym.features.extractor import FeatureExtractor
+
+        extractor = FeatureExtractor(device=args.device)
     start = time.perf_counter()
     root = prepare_features(scenario, extractor)
     seconds = time.perf_counter() - start
     start = time.perf_counter()
-    feats = load_features(scenario, None if extractor is None else extractor.fingerprint())
+    feats = load_features(scenario, extractor.fingerprint())
     load_seconds = time.perf_counter() - start
     sizes = ", ".join(f"{s} {len(f)}" for s, f in feats.items())
     print(f"features of {scenario.name!r} ready in {root} ({sizes} frames; "
@@ -411,6 +415,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--maskrcnn-weights", type=Path, default=None,
                    help="use torchvision's Mask R-CNN R50-FPN with this COCO state-dict file "
                    "instead of the default extractor (needs the [maskrcnn] extra)")
+    p.add_argument("--device", default="cpu",
+                   help="where the extractor runs: cpu (default) or cuda")
     p.set_defaults(func=_cmd_prepare)
 
     p = sub.add_parser(

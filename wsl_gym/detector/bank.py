@@ -24,10 +24,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from wsl_gym._device import checked_device
 from wsl_gym._io import atomic_npy, file_lock
 from wsl_gym.data.boxes import as_boxes, box_iou
 from wsl_gym.data.scenario import Frame, frame_annotations
-from wsl_gym.detector.falkon import GaussianKernel, whiten
+from wsl_gym.detector.falkon import GaussianKernel, rows_matmul, whiten
 from wsl_gym.metrics.voc import StackedBoxes, stack_records
 
 __all__ = ["Detections", "FeatureBasis", "FrameBank", "FrameExamples", "ground_truth_examples"]
@@ -82,12 +83,12 @@ class FeatureBasis:
         """``(X - mean) * scale`` as float32."""
         return (np.asarray(X, dtype=np.float32) - self.mean) * np.float32(self.scale)
 
-    def phi(self, X: np.ndarray) -> np.ndarray:
+    def phi(self, X: np.ndarray, device: torch.device | str = "cpu") -> np.ndarray:
         """Whitened kernel rows ``k(normalise(X), centers) T^{-1}: (n, M)`` float32 of raw
         features ``X: (n, D)`` (:meth:`phi_normalised`)."""
-        return self.phi_normalised(self.normalise(X))
+        return self.phi_normalised(self.normalise(X), device)
 
-    def phi_normalised(self, Xn: np.ndarray) -> np.ndarray:
+    def phi_normalised(self, Xn: np.ndarray, device: torch.device | str = "cpu") -> np.ndarray:
         """Whitened kernel rows ``Phi = k(Xn, centers) T^{-1}: (n, M)`` float32 of
         normalised ``Xn``: the kernel block in float32, the triangular solve in float64.
 
@@ -95,10 +96,12 @@ class FeatureBasis:
         ``Phi beta``, the Gram matrix is ``Phi^T Phi``): its rows have norm <= 1, so their
         float32 rounding moves a score by ~1e-6, where the same rounding of the raw kernel
         rows, multiplied by ``alpha = T^{-1} beta`` (entries up to ~20), moved it by
-        ~2e-4 (measured on the large-shift val split)."""
+        ~2e-4 (measured on the large-shift val split). ``device``: where the kernel blocks
+        and the solve run (e.g. ``"cuda"``); the rows come back as numpy."""
         out = np.empty((len(Xn), self.n_centers), dtype=np.float32)
-        for start, block in self.kernel.blocks(Xn, self.centers):
-            out[start:start + len(block)] = whiten(block, self.T).numpy()
+        T = self.T.to(device)
+        for start, block in self.kernel.blocks(Xn, self.centers, device):
+            out[start:start + len(block)] = whiten(block, T).cpu().numpy()
         return out
 
     def refine_dims(self, n_features: int) -> int:
@@ -214,12 +217,15 @@ class FrameBank:
     float32 per frame. With ``cache`` (a path prefix), ``precompute()`` writes them to
     ``<cache>.kernel.npy`` and ``<cache>.refine.npy`` once (temp file + rename, under a
     lock) and every bank made later with the same prefix memory-maps them: processes
-    share one copy in the page cache and nothing is recomputed.
+    share one copy in the page cache and nothing is recomputed. ``device`` (e.g.
+    ``"cuda"``): where kernel rows are computed and where :meth:`scores_block` multiplies
+    them (the split's rows are copied there on first use); ``"cpu"`` keeps everything in
+    (shared) host memory.
     """
 
     def __init__(self, features, frames: tuple[Frame, ...] | list[Frame], basis: FeatureBasis,
                  negative_iou: float = 0.3, refine_min_iou: float = 0.6,
-                 cache: str | Path | None = None) -> None:
+                 cache: str | Path | None = None, device: torch.device | str = "cpu") -> None:
         if len(features) != len(frames):
             raise ValueError(f"features cover {len(features)} frames but {len(frames)} frames "
                              f"were given")
@@ -229,6 +235,8 @@ class FrameBank:
         self.negative_iou = negative_iou
         self.refine_min_iou = refine_min_iou
         self.cache = None if cache is None else Path(cache)
+        self.device = checked_device(device)
+        self._device_kernel: torch.Tensor | None = None
         self._ground_truth: dict[int, FrameExamples] = {}
         self._gt_kernel: np.ndarray | None = None
         n, p = features.boxes.shape[:2]
@@ -287,7 +295,7 @@ class FrameBank:
         refine = self._refine if refine is None else refine
         counts = self.counts[todo]
         X = np.concatenate([self.features.proposals(i)[2] for i in todo])
-        K = self.basis.phi(X)
+        K = self.basis.phi(X, self.device)
         R = self.basis.refine_features(X)
         offsets = np.concatenate([[0], np.cumsum(counts)])
         for i, lo, hi in zip(todo, offsets[:-1], offsets[1:], strict=True):
@@ -331,6 +339,24 @@ class FrameBank:
     def kernel_block(self, frames: np.ndarray) -> np.ndarray:
         """Kernel rows ``(F, P, M)`` of ``frames`` (a view when they are consecutive)."""
         return self._block(self._kernel, frames)
+
+    def scores_block(self, frames: np.ndarray, beta: np.ndarray) -> np.ndarray:
+        """Class scores ``(F, P, k)`` float32 of ``frames``: their kernel rows times
+        ``beta: (M, k)`` float32, on the bank's device."""
+        if self.device.type == "cpu":
+            K = self.kernel_block(frames)
+            return rows_matmul(K.reshape(-1, K.shape[2]), beta).reshape(*K.shape[:2], -1)
+        return self._device_scores(frames, beta)
+
+    def _device_scores(self, frames: np.ndarray, beta: np.ndarray) -> np.ndarray:
+        """:meth:`scores_block` on ``device``, where the split's rows are copied once (a
+        view of the host arrays on the CPU)."""
+        if self._device_kernel is None:
+            self.precompute()
+            self._device_kernel = torch.from_numpy(self._kernel).to(self.device)
+        index = torch.as_tensor(frames, device=self.device)
+        return (self._device_kernel[index] @ torch.from_numpy(beta).to(self.device)
+                ).cpu().numpy()
 
     def refine_block(self, frames: np.ndarray) -> np.ndarray:
         """Refinement features ``(F, P, r)`` of ``frames`` (a view when consecutive)."""

@@ -123,14 +123,16 @@ class GaussianKernel:
             raise ValueError(f"dtype must be one of {sorted(_DTYPES)} (found {self.dtype!r})")
         return _DTYPES[self.dtype]
 
-    def blocks(self, A: ArrayLike, B: ArrayLike) -> Iterator[tuple[int, torch.Tensor]]:
-        """Yield ``(start, K[start:start + block_size])`` as float64 torch tensors."""
+    def blocks(self, A: ArrayLike, B: ArrayLike, device: torch.device | str | None = None
+               ) -> Iterator[tuple[int, torch.Tensor]]:
+        """Yield ``(start, K[start:start + block_size])`` as float64 torch tensors (on
+        ``device`` when given: each block of ``A`` is moved there as it is used)."""
         dtype = self._check()
-        A_t, B_t = _tensor(A, None), _tensor(B, dtype)
+        A_t, B_t = _tensor(A, None), _tensor(B, dtype).to(device)
         b_sq = (B_t * B_t).sum(1)
         scale = -1.0 / (2.0 * float(self.sigma) ** 2)
         for start in range(0, A_t.shape[0], self.block_size):
-            a = A_t[start : start + self.block_size].to(dtype)
+            a = A_t[start : start + self.block_size].to(B_t.device, dtype)
             sq = torch.addmm(b_sq + (a * a).sum(1, keepdim=True), a, B_t.T, alpha=-2.0)
             yield start, sq.clamp_(min=0.0).mul_(scale).exp_().to(torch.float64)
 

@@ -372,12 +372,14 @@ class OnlineDetector:
 
     # --- prediction -------------------------------------------------------------------
 
-    def bank(self, features, frames, cache: str | Path | None = None) -> FrameBank:
+    def bank(self, features, frames, cache: str | Path | None = None,
+             device: str = "cpu") -> FrameBank:
         """A :class:`FrameBank` of a split's cached features for this detector's basis
-        (``cache``: where its kernel rows are kept on disk, see :class:`FrameBank`)."""
+        (``cache``: where its kernel rows are kept on disk; ``device``: where they are
+        computed and multiplied; see :class:`FrameBank`)."""
         self._check_fitted()
         return FrameBank(features, frames, self.basis_, self.config.negative_iou,
-                         self.config.refine_min_iou, cache)
+                         self.config.refine_min_iou, cache, device)
 
     def scores(self, bank: FrameBank, i: int) -> np.ndarray:
         """Class scores ``(P_i, k)`` float32 of frame ``i``'s proposals."""
@@ -437,9 +439,8 @@ class OnlineDetector:
         (``offsets: (F + 1,)``)."""
         self._check_bank(bank)
         frames = np.asarray(frames, dtype=np.int64).reshape(-1)
-        K = bank.kernel_block(frames)
-        S = rows_matmul(K.reshape(-1, K.shape[2]), self._beta32)
-        return self._detect_frames(bank, frames, S.reshape(*K.shape[:2], -1), max_detections)
+        return self._detect_frames(bank, frames, bank.scores_block(frames, self._beta32),
+                                   max_detections)
 
     def _detect_frames(self, bank: FrameBank, frames: np.ndarray, S: np.ndarray,
                        max_detections: int | None = None) -> tuple[Detections, np.ndarray]:

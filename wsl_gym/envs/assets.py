@@ -65,11 +65,13 @@ class Assets:
     seed: OnlineDetector
     cache: Path
 
-    def bank(self, split: str) -> FrameBank:
+    def bank(self, split: str, device: str = "cpu") -> FrameBank:
         """The seed's :class:`~wsl_gym.detector.bank.FrameBank` of ``split``, its kernel
-        rows computed once per seed and memory-mapped from ``<cache>.<split>.*.npy``."""
+        rows computed once per seed (on ``device``) and memory-mapped from
+        ``<cache>.<split>.*.npy``."""
         bank = self.seed.bank(self.features[split], self.scenario.splits[split],
-                              cache=self.cache.with_name(f"{self.cache.name}.{split}"))
+                              cache=self.cache.with_name(f"{self.cache.name}.{split}"),
+                              device=device)
         return bank.precompute()
 
 

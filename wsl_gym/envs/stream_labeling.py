@@ -11,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from wsl_gym._device import checked_device
 from wsl_gym.data.boxes import box_iou
 from wsl_gym.data.images import read_image
 from wsl_gym.data.inspect import draw_boxes
@@ -58,8 +59,11 @@ class StreamLabelingConfig:
     makes the env query-only (``action_masks()`` hides pseudo-label, and an unmasked one
     is a skip flagged ``info["invalid_action"]``): for AL agents, which would otherwise
     pseudo-label blindly without CIV. ``report_test``: ``False`` skips the test mAP at the
-    episode's end (``info`` then has no ``map_test``; ~0.8 s on a 500-frame test split, which
-    training never reads). ``detector``, ``civ``: their configs.
+    episode's end (``info`` then has no ``map_test``; ~0.1 s on a 500-frame test split, which
+    training never reads). ``device``: where CIV's feature extractor, the kernel rows and
+    the detector's products over many frames run (``"cpu"``, or ``"cuda"`` where torch has
+    a GPU; results move in the last bits across devices). ``detector``, ``civ``: their
+    configs.
     """
 
     budget: int = 20
@@ -74,6 +78,7 @@ class StreamLabelingConfig:
     cross_validate: bool = True
     allow_pseudo_label: bool = True
     report_test: bool = True
+    device: str = "cpu"
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     civ: CIVConfig = field(default_factory=CIVConfig)
 
@@ -91,6 +96,7 @@ class StreamLabelingConfig:
                 len(self.stream_range) == 2 and 0 <= self.stream_range[0] < self.stream_range[1]):
             raise ValueError(f"stream_range must be (start, stop) with 0 <= start < stop "
                              f"(found {self.stream_range})")
+        checked_device(self.device)
 
 
 @dataclass(frozen=True)
@@ -213,8 +219,8 @@ class StreamLabelingEnv(gym.Env):
         assets = load_assets(self.scenario_arg, replace(cfg.detector, seed=cfg.seed))
         self.scenario = assets.scenario
         self.seed_detector = assets.seed
-        self._stream, self._val, self._test = (assets.bank(s) for s in ("stream", "val",
-                                                                         "test"))
+        self._stream, self._val, self._test = (assets.bank(s, cfg.device)
+                                               for s in ("stream", "val", "test"))
         self._image_features = np.asarray(assets.features["stream"].image_features,
                                           dtype=np.float32)
         self._seed_map_val = self.seed_detector.evaluate(self._val).map
@@ -236,7 +242,8 @@ class StreamLabelingEnv(gym.Env):
         if self._civ is None:
             from wsl_gym.features.extractor import FeatureExtractor
 
-            self._civ = CrossImageValidator(FeatureExtractor(), self.scenario.labeled,
+            self._civ = CrossImageValidator(FeatureExtractor(device=self.config.device),
+                                            self.scenario.labeled,
                                             replace(self.config.civ,
                                                     threshold=self.config.score_threshold),
                                             self.scenario.root / "features" / "civ")

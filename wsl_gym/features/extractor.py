@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from wsl_gym._device import checked_device
 from wsl_gym.features.backbone import EfficientNetLite0, load_backbone
 from wsl_gym.features.roi_align import roi_align
 from wsl_gym.features.rpn import (
@@ -131,16 +132,21 @@ class FeatureExtractor:
     """Frozen backbone + RPN + RoIAlign; see the module docstring.
 
     ``rpn_weights=None`` builds an extractor without proposals (`backbone_maps` only, as
-    used to train the RPN itself).
+    used to train the RPN itself). ``device`` (e.g. ``"cuda"``) is where the networks and
+    RoIAlign run; results are numpy arrays on the host either way, and the device is not
+    part of the fingerprint (its features differ from the CPU's in the last bits).
     """
 
     def __init__(
         self, config: ExtractorConfig = ExtractorConfig(),
         rpn_weights: str | Path | None = DEFAULT_RPN_WEIGHTS,
+        device: str | torch.device = "cpu",
     ) -> None:
         self.config = config
-        self.backbone: EfficientNetLite0 = load_backbone(config.backbone)
-        self.rpn: RPNHead | None = None if rpn_weights is None else load_rpn(rpn_weights)
+        self.device = checked_device(device)
+        self.backbone: EfficientNetLite0 = load_backbone(config.backbone).to(self.device)
+        self.rpn: RPNHead | None = (None if rpn_weights is None
+                                    else load_rpn(rpn_weights).to(self.device))
         self.rpn_weights = None if rpn_weights is None else Path(rpn_weights)
         self._anchors: dict[tuple[int, int], np.ndarray] = {}
 
@@ -208,11 +214,11 @@ class FeatureExtractor:
         (in_h, in_w), _ = self.input_size(images[0])
         per_image = []
         for i in range(len(images)):
-            boxes, obj = proposals(logits[i].numpy(), deltas[i].numpy(), anchors, in_w, in_h,
-                                   self.rpn.config)
+            boxes, obj = proposals(logits[i].cpu().numpy(), deltas[i].cpu().numpy(), anchors,
+                                   in_w, in_h, self.rpn.config)
             per_image.append((boxes, obj, to_input_boxes(extra[i], scale)))
         pooled = self._pool(maps, [np.concatenate([b, e]) for b, _, e in per_image])
-        image_features = maps[self.config.image_map].float().mean(dim=(2, 3)).numpy()
+        image_features = maps[self.config.image_map].float().mean(dim=(2, 3)).cpu().numpy()
         out = []
         for i, (boxes, obj, _) in enumerate(per_image):
             feats = pooled[i]
@@ -237,7 +243,7 @@ class FeatureExtractor:
                 pooled = roi_align(fmap, rois, side, 1.0 / stride,
                                    sampling_ratio=self.config.sampling_ratio, aligned=True)
                 parts.append(pooled.flatten(1))
-            flat = torch.cat(parts, dim=1).numpy().astype(np.float32)
+            flat = torch.cat(parts, dim=1).cpu().numpy().astype(np.float32)
         counts = np.cumsum([0] + [len(b) for b in boxes])
         return [flat[counts[i]:counts[i + 1]] for i in range(len(boxes))]
 

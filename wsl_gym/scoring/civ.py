@@ -143,7 +143,8 @@ class CrossImageValidator:
     """CIV of stream frames against ``labeled`` frames, with a cache of stitched RoIs.
 
     ``extractor`` is the :class:`~wsl_gym.features.extractor.FeatureExtractor` whose cached
-    features the detector was trained on. ``validate(detector, frame_index, frame,
+    features the detector was trained on; the stitched images' kernel rows are computed on
+    its ``device``. ``validate(detector, frame_index, frame,
     detections)`` returns a :class:`CIVResult`.
     """
 
@@ -207,7 +208,8 @@ class CrossImageValidator:
                 found[t.key] = self._save(t.key, r.boxes, r.roi_features.astype(np.float16))
         if found:
             feats = np.concatenate([f for _, f in found.values()])
-            K, R = basis.phi(feats), basis.refine_features(feats)
+            K = basis.phi(feats, getattr(self.extractor, "device", "cpu"))
+            R = basis.refine_features(feats)
             start = 0
             for key, (boxes, f) in found.items():
                 stop = start + len(f)
