@@ -12,7 +12,7 @@ _threads.single_threaded_numpy_blas()  # torch's threads do the large products
 ENV_IDS = ("wsl_gym/StreamLabeling-v0", "wsl_gym/StreamLabelingSmallShift-v0")
 """The registered environment ids (large-shift and small-shift presets by default)."""
 
-register(id=ENV_IDS[0], entry_point="wsl_gym.envs.stream_labeling:StreamLabelingEnv",
-         kwargs={"scenario": "large-shift"})
-register(id=ENV_IDS[1], entry_point="wsl_gym.envs.stream_labeling:StreamLabelingEnv",
-         kwargs={"scenario": "small-shift"})
+for _id, _scenario in zip(ENV_IDS, ("large-shift", "small-shift"), strict=True):
+    register(id=_id, entry_point="wsl_gym.envs.stream_labeling:StreamLabelingEnv",
+             vector_entry_point="wsl_gym.envs.vector:StreamLabelingVectorEnv",
+             kwargs={"scenario": _scenario})

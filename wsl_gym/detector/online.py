@@ -67,7 +67,8 @@ from wsl_gym.detector.minibootstrap import MinibootstrapConfig
 from wsl_gym.detector.refine import BoxRefiner
 from wsl_gym.metrics.voc import DetectionMetrics, StackedBoxes, evaluate_stacked
 
-__all__ = ["DETECTION_THRESHOLD", "MODEL_VERSION", "DetectorConfig", "OnlineDetector"]
+__all__ = ["DETECTION_THRESHOLD", "MODEL_VERSION", "DetectorConfig", "OnlineDetector",
+           "predict_stacked_together"]
 
 MODEL_VERSION = 2
 """Bumped whenever a change to this module changes the fitted model, so caches of pickled
@@ -430,8 +431,7 @@ class OnlineDetector:
     def predict_stacked(self, bank: FrameBank) -> StackedBoxes:
         """:meth:`predict_all` as the metrics take it: every frame's detections
         concatenated in frame order (:class:`~wsl_gym.metrics.voc.StackedBoxes`)."""
-        flat, offsets = self._predict_flat(bank, np.arange(len(bank)))
-        return StackedBoxes.from_arrays(flat.boxes, flat.labels, flat.scores, np.diff(offsets))
+        return predict_stacked_together([self], bank)[0]
 
     def _predict_flat(self, bank: FrameBank, frames: Sequence[int] | np.ndarray,
                       max_detections: int | None = None) -> tuple[Detections, np.ndarray]:
@@ -481,3 +481,23 @@ class OnlineDetector:
         """VOC mAP at IoU 0.5 of this detector on every frame of ``bank``."""
         return evaluate_stacked(self.predict_stacked(bank), bank.annotations,
                                 use_07_metric=use_07_metric)
+
+
+def predict_stacked_together(detectors: Sequence[OnlineDetector], bank: FrameBank
+                             ) -> list[StackedBoxes]:
+    """:meth:`OnlineDetector.predict_stacked` of several detectors of one seed on one bank,
+    their kernel-row products done as one (the rows are read once for all; each column
+    block has the same bits as its own product), the rest detector by detector."""
+    if not detectors:
+        return []
+    for d in detectors:
+        d._check_bank(bank)
+    frames = np.arange(len(bank))
+    S = bank.scores_block(frames, np.concatenate([d._beta32 for d in detectors], axis=1))
+    k = S.shape[2] // len(detectors)
+    out = []
+    for j, d in enumerate(detectors):
+        flat, offsets = d._detect_frames(bank, frames, S[:, :, j * k:(j + 1) * k])
+        out.append(StackedBoxes.from_arrays(flat.boxes, flat.labels, flat.scores,
+                                            np.diff(offsets)))
+    return out

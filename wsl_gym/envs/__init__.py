@@ -1,4 +1,4 @@
-"""Gymnasium environments: StreamLabelingEnv and its registered ids."""
+"""Gymnasium environments: StreamLabelingEnv, its in-process vector env and SB3 adapter."""
 
 from wsl_gym.envs.shaping import PacingShaping
 from wsl_gym.envs.stream_labeling import (
@@ -7,6 +7,7 @@ from wsl_gym.envs.stream_labeling import (
     StreamLabelingEnv,
     StreamPool,
 )
+from wsl_gym.envs.vector import SB3VecEnv, StreamLabelingVectorEnv
 
-__all__ = ["Action", "PacingShaping", "StreamLabelingConfig", "StreamLabelingEnv",
-           "StreamPool"]
+__all__ = ["Action", "PacingShaping", "SB3VecEnv", "StreamLabelingConfig", "StreamLabelingEnv",
+           "StreamLabelingVectorEnv", "StreamPool"]

@@ -19,7 +19,7 @@ from wsl_gym.detector.bank import Detections
 from wsl_gym.detector.online import DETECTION_THRESHOLD, DetectorConfig
 from wsl_gym.envs.assets import load_assets
 from wsl_gym.metrics.errors import stacked_top_detection_errors
-from wsl_gym.metrics.voc import evaluate_stacked
+from wsl_gym.metrics.voc import StackedBoxes, evaluate_stacked
 from wsl_gym.scoring.civ import CIVConfig, CrossImageValidator
 
 __all__ = ["Action", "StreamLabelingConfig", "StreamLabelingEnv", "StreamPool"]
@@ -228,7 +228,7 @@ class StreamLabelingEnv(gym.Env):
         if self._range[1] > len(self._stream):
             raise ValueError(f"stream_range {self._range} goes past the stream's "
                              f"{len(self._stream)} frames")
-        self._civ = None
+        self._made: dict[str, Any] = {}  # the CIV validator and the pool, made on first use
         self.detector = None
         self._episode = self.config
         # the seed's detections of stream frames, the same in every episode (until its
@@ -239,15 +239,14 @@ class StreamLabelingEnv(gym.Env):
     @property
     def civ(self) -> CrossImageValidator:
         """The CIV validator (its feature extractor is loaded on first use)."""
-        if self._civ is None:
+        if "civ" not in self._made:
             from wsl_gym.features.extractor import FeatureExtractor
 
-            self._civ = CrossImageValidator(FeatureExtractor(device=self.config.device),
-                                            self.scenario.labeled,
-                                            replace(self.config.civ,
-                                                    threshold=self.config.score_threshold),
-                                            self.scenario.root / "features" / "civ")
-        return self._civ
+            self._made["civ"] = CrossImageValidator(
+                FeatureExtractor(device=self.config.device), self.scenario.labeled,
+                replace(self.config.civ, threshold=self.config.score_threshold),
+                self.scenario.root / "features" / "civ")
+        return self._made["civ"]
 
     # --- episode ----------------------------------------------------------------------
 
@@ -354,6 +353,17 @@ class StreamLabelingEnv(gym.Env):
                          self._episode.allow_pseudo_label])
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
+        retrained = self._act(action)
+        new_map = self.detector.evaluate(self._val).map if retrained else None
+        test = self.detector.predict_stacked(self._test) if self._wants_test_report() else None
+        return self._finish(new_map, test)
+
+    # step in three parts, so that a vector env can score several models' val (and test)
+    # frames in one product between them: act, [val mAP, test detections], finish
+
+    def _act(self, action) -> bool:
+        """Apply ``action`` to the current frame and move to the next; retrain when due.
+        Returns whether it retrained (the step then needs the new val mAP)."""
         if self.detector is None:
             raise RuntimeError("call reset() before step()")
         if self._t >= len(self._frames):
@@ -361,9 +371,9 @@ class StreamLabelingEnv(gym.Env):
         action = self._check_action(action)
         cfg = self.config
         i = int(self._frames[self._t])
-        reward, invalid = 0.0, False
+        self._step_cost, self._step_invalid = 0.0, False
         if not self.action_masks()[action]:
-            action, invalid = Action.SKIP, True
+            action, self._step_invalid = Action.SKIP, True
         if action == Action.QUERY:
             self.detector.add(self._stream.ground_truth(i))
             self._queries += 1
@@ -372,7 +382,7 @@ class StreamLabelingEnv(gym.Env):
             self._queried_features = np.concatenate([self._queried_features, x[None]])
             self._queried_norms = np.append(self._queried_norms, np.linalg.norm(x))
             self._pending = True
-            reward -= cfg.label_cost
+            self._step_cost = cfg.label_cost
         elif action == Action.PSEUDO_LABEL:
             examples = self._stream.pseudo(i, self._detections, cfg.score_threshold)
             if len(examples.positive_labels):
@@ -382,28 +392,34 @@ class StreamLabelingEnv(gym.Env):
                 self._count_pseudo_label_quality(i)
         self._last_action = int(action)
         self._t += 1
-        terminated = self._t == len(self._frames)
-        gain = 0.0
-        if self._pending and (terminated or self._t % cfg.retrain_every == 0):
+        if self._pending and (self._t == len(self._frames) or self._t % cfg.retrain_every == 0):
             self.detector.retrain()
             self._retrained, self._model_detections = True, {}
-            new = self.detector.evaluate(self._val).map
-            gain, self._map_val = new - self._map_val, new
             self._pending = False
-        reward += cfg.reward_scale * gain
-        info = self._info(gain, invalid)
+            return True
+        return False
+
+    def _wants_test_report(self) -> bool:
+        return self._t == len(self._frames) and self.config.report_test
+
+    def _finish(self, new_map: float | None, test: StackedBoxes | None
+                ) -> tuple[np.ndarray, float, bool, bool, dict]:
+        """The rest of :meth:`step`, given the val mAP of this step's retrain (``None``
+        without one) and, at the end of an episode that reports it, the final model's
+        test detections."""
+        gain = 0.0
+        if new_map is not None:
+            gain, self._map_val = new_map - self._map_val, new_map
+        reward = -self._step_cost + self.config.reward_scale * gain
+        info = self._info(gain, self._step_invalid)
+        terminated = self._t == len(self._frames)
         if not terminated:
             self._observe()
-        elif cfg.report_test:
-            info.update(self._test_report())
+        elif test is not None:
+            gt = self._test.annotations
+            info.update(map_test=evaluate_stacked(test, gt).map,
+                        test_errors=stacked_top_detection_errors(test, gt))
         return self._obs.copy(), float(reward), terminated, False, info
-
-    def _test_report(self) -> dict:
-        """The final model's test mAP and the kinds of its top test detections
-        (:func:`wsl_gym.metrics.top_detection_errors`)."""
-        det, gt = self.detector.predict_stacked(self._test), self._test.annotations
-        return {"map_test": evaluate_stacked(det, gt).map,
-                "test_errors": stacked_top_detection_errors(det, gt)}
 
     def _count_pseudo_label_quality(self, i: int) -> None:
         """Diagnostics (never observed) of frame ``i``'s pseudo-label against its hidden
@@ -462,15 +478,15 @@ class StreamLabelingEnv(gym.Env):
 
     def pool(self) -> StreamPool:
         """The whole stream for pool-based baselines (stream-based agents never use it)."""
-        if not hasattr(self, "_pool"):
+        if "pool" not in self._made:
             scores = np.array([self.seed_detector.scores(self._stream, i).max()
                                for i in range(len(self._stream))], dtype=np.float32)
             feats = self._image_features.copy()
             feats.flags.writeable = False
             scores.flags.writeable = False
-            self._pool = StreamPool(feats, scores, tuple(f.frame_id for f in
-                                                         self.scenario.stream))
-        return self._pool
+            self._made["pool"] = StreamPool(feats, scores,
+                                            tuple(f.frame_id for f in self.scenario.stream))
+        return self._made["pool"]
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
@@ -496,11 +512,19 @@ class StreamLabelingEnv(gym.Env):
                     (255, 255, 0), 1, cv2.LINE_AA)
         return image
 
+    def _sibling(self) -> StreamLabelingEnv:
+        """Another env over this one's loaded scenario, banks, seed and CIV caches (a vector
+        env's members), with its own episodes and random generator; reset it first."""
+        new = object.__new__(type(self))  # copy.copy would go through __setstate__: reload
+        vars(new).update(vars(self))  # shares the loaded state, seed detections and _made
+        new.detector, new._np_random, new._model_detections = None, None, {}
+        return new
+
     # --- pickling: the heavy, derived state is rebuilt from the disk caches -----------
 
     def __getstate__(self) -> dict:
         state = {k: v for k, v in vars(self).items()
-                 if k not in ("_stream", "_val", "_test", "_civ", "_pool", "seed_detector",
+                 if k not in ("_stream", "_val", "_test", "_made", "seed_detector",
                               "scenario", "_image_features", "_seed_detections",
                               "_model_detections")}
         return state
