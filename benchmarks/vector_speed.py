@@ -44,9 +44,11 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--window", type=int, default=300)
     parser.add_argument("--budget", type=int, default=10)
+    parser.add_argument("--test-report", action="store_true",
+                        help="report_test=True (the env's default; training turns it off)")
     args = parser.parse_args()
     settings = {"scenario": args.scenario, "window": args.window, "budget": args.budget,
-                "cross_validate": False, "allow_pseudo_label": False, "report_test": False}
+                "cross_validate": False, "allow_pseudo_label": False, "report_test": args.test_report}
     steps = (args.window + 1) * args.episodes  # NEXT_STEP autoreset: one reset step each
     rates = {}
     for mode in ("vector_entry_point", "sync", "async"):
