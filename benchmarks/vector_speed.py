@@ -48,7 +48,8 @@ def main() -> None:
                         help="report_test=True (the env's default; training turns it off)")
     args = parser.parse_args()
     settings = {"scenario": args.scenario, "window": args.window, "budget": args.budget,
-                "cross_validate": False, "allow_pseudo_label": False, "report_test": args.test_report}
+                "cross_validate": False, "allow_pseudo_label": False,
+                "report_test": args.test_report}
     steps = (args.window + 1) * args.episodes  # NEXT_STEP autoreset: one reset step each
     rates = {}
     for mode in ("vector_entry_point", "sync", "async"):
