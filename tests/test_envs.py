@@ -62,7 +62,7 @@ def test_same_seed_same_actions_same_everything(root):
 def test_detections_are_those_of_the_current_model(root):
     """The env predicts a retrain interval's frames in one batch (the seed's once for all
     episodes): each step's detections are the current model's of that frame, bit for bit."""
-    env = make(root).unwrapped
+    env = make(root, cross_validate=False).unwrapped
     rng = np.random.default_rng(0)
     for seed in (0, 1):
         env.reset(seed=seed)
