@@ -146,8 +146,11 @@ def make_vec_env(scenario: str, settings: dict, n_envs: int, seed: int,
     loaded scenario (:class:`~wsl_gym.envs.SB3VecEnv`, 1.5x-1.8x the env steps per second
     of worker processes here), or, with :class:`~wsl_gym.envs.PacingShaping` of weight
     ``shaping`` > 0 (a wrapper of single envs), in ``SubprocVecEnv`` workers when
-    ``n_envs`` > 1, each with ``threads`` torch threads (default: cores / ``n_envs``)."""
+    ``n_envs`` > 1, each with ``threads`` torch threads (default: cores / ``n_envs``; in
+    one process ``threads``, when given, is this process's)."""
     if not shaping:
+        if threads:
+            torch.set_num_threads(threads)  # this process steps every env
         venv = SB3VecEnv(StreamLabelingVectorEnv(n_envs, scenario=scenario, **settings))
         venv.seed(seed)
         return VecMonitor(venv)

@@ -75,12 +75,17 @@ def test_benchmark_engine_ray_on_the_command_line_resumes(root, tmp_path, capsys
 def test_two_trial_sweep_runs_locally(root, tmp_path):
     from baselines.sweep import sweep
 
-    results = sweep("ppo", root, timesteps=64, samples=2, out=tmp_path,
+    results = sweep("ppo", root, timesteps=64, samples=2, seeds=[0, 1], out=tmp_path,
                     env={"window": 20, "budget": 3, "cross_validate": False},
                     hyperparameters={"n_steps": 32, "batch_size": 32, "n_epochs": 1})
-    assert len(results) == 2
-    assert results[0]["validation_return"] >= results[1]["validation_return"]
-    for r in results:
+    assert len(results) == 4
+    assert sorted((r["set"], r["seed"]) for r in results) == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    assert results[0]["set_mean_return"] >= results[-1]["set_mean_return"]
+    for r in results:  # each set trained with both seeds, with the same hyper-parameters
+        twin = next(x for x in results if x["set"] == r["set"] and x["seed"] != r["seed"])
+        assert twin["hyperparameters"] == r["hyperparameters"]
+        assert r["set_mean_return"] == pytest.approx(
+            (r["validation_return"] + twin["validation_return"]) / 2)
         assert {"learning_rate", "gamma", "ent_coef"} <= set(r["hyperparameters"])
         assert (tmp_path / r["model"]).exists()
     assert ray.is_initialized()  # the module's Ray, left running for the next test

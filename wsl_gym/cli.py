@@ -297,9 +297,15 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
     results = sweep(args.algo, args.scenario, args.timesteps, args.samples, args.out,
                     seeds=args.seeds, env=_env_settings(args), address=args.address)
-    for r in results:
-        print(f"{r['trial']}: {r['hyperparameters']} -> validation return "
-              f"{r['validation_return']:.2f}")
+    shown = set()
+    for r in results:  # best set first, one line per set
+        if r["set"] in shown:
+            continue
+        shown.add(r["set"])
+        returns = [f"{x['validation_return']:.2f}" for x in results if x["set"] == r["set"]]
+        hyper = ", ".join(f"{k} {v:.3g}" for k, v in r["hyperparameters"].items())
+        print(f"set {r['set']} ({hyper}): validation return {r['set_mean_return']:.2f} "
+              f"mean over seeds ({', '.join(returns)})")
     return 0
 
 
