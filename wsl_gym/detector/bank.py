@@ -393,7 +393,7 @@ class FrameBank:
         i = self._check_index(i)
         if i not in self._ground_truth:
             if self._gt_kernel is None:  # every box of the split in one batch, once
-                self._gt_kernel = self.basis.phi(self.features.gt_features)
+                self._gt_kernel = self.basis.phi(self.features.gt_features, self.device)
             frame = self.frames[i]
             keep = ~frame.difficult
             positives = _checked_gt(self.features, i, frame)[keep]
@@ -415,11 +415,9 @@ class FrameBank:
                               positive_kernel=self.kernel(i)[rois])
 
     def _examples(self, i: int, boxes: np.ndarray, labels: np.ndarray, positives: np.ndarray,
-                  ignore: np.ndarray, positive_kernel: np.ndarray | None) -> FrameExamples:
+                  ignore: np.ndarray, positive_kernel: np.ndarray) -> FrameExamples:
         roi_boxes, X = self.proposals(i)
         ex = frame_examples(roi_boxes, X, boxes, labels, positives, ignore,
                             self.negative_iou, self.refine_min_iou)
-        if positive_kernel is None:
-            positive_kernel = self.basis.phi(positives)
         return replace(ex, basis=self.basis, positive_kernel=positive_kernel,
                        roi_kernel=self.kernel(i))

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from wsl_gym._device import checked_device
 from wsl_gym.features.extractor import ImageFeatures, check_extract_inputs, same_size_batches
 
 INSTALL_HINT = "install the [maskrcnn] extra: pip install 'wsl-gym[maskrcnn]'"
@@ -154,11 +155,11 @@ class MaskRCNNExtractor:
 
     def __init__(self, config: MaskRCNNConfig, *, device: str | torch.device = "cpu") -> None:
         self.config = config
+        self.device = checked_device(device)
         self.torchvision_version = _import_torchvision().__version__
         self.model = build_model(config)
         self.weights_sha256 = load_weights(self.model, Path(config.weights_path))
-        self.model.eval().requires_grad_(False).to(device)
-        self.device = torch.device(device)
+        self.model.eval().requires_grad_(False).to(self.device)
 
     @property
     def feature_dim(self) -> int:

@@ -208,7 +208,7 @@ class CrossImageValidator:
                 found[t.key] = self._save(t.key, r.boxes, r.roi_features.astype(np.float16))
         if found:
             feats = np.concatenate([f for _, f in found.values()])
-            K = basis.phi(feats, getattr(self.extractor, "device", "cpu"))
+            K = basis.phi(feats, self.extractor.device)
             R = basis.refine_features(feats)
             start = 0
             for key, (boxes, f) in found.items():
