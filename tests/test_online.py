@@ -92,7 +92,9 @@ def test_update_does_not_depend_on_the_order_of_frames(seeded, stream):
     b.retrain()
     np.testing.assert_allclose(a.alpha_, b.alpha_, rtol=1e-9,
                                atol=1e-9 * np.abs(a.alpha_).max())
-    np.testing.assert_allclose(a.refiner_.coef_, b.refiner_.coef_, atol=1e-10)
+    # the refiner's sums are float32 products: the order moves their last bits
+    np.testing.assert_allclose(a.refiner_.coef_, b.refiner_.coef_, rtol=1e-4,
+                               atol=1e-6 * np.abs(a.refiner_.coef_).max())
 
 
 def test_added_negatives_are_the_hard_ones_of_the_last_retrain(seeded, stream):

@@ -312,6 +312,12 @@ count), while a taller one is split by rows, each row summed alone. So a row's r
 the same bits whatever the thread count and whichever rows share its product (a frame
 predicted alone or in a batch, in a one-thread worker or a two-thread process; tested)."""
 
+MIN_GEMM_ROWS = 16
+"""Shorter products are padded with zero rows to this many: MKL sums a product of very few
+rows in another order (gemv for one row on Intel; up to 3 rows, or up to 11 on two threads,
+on an AVX2 AMD EPYC), so a row alone would differ in its last bits from the same row in a
+batch."""
+
 BLOCK_ROWS = 6000
 """Rows per torch product in :func:`rows_matmul` (24 MB of kernel rows: blocks that stay in
 cache scored the 200 val frames in 17-20 ms against 28 ms for one product, on 2 threads)."""
@@ -334,8 +340,10 @@ def rows_matmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 def _rows_product(A: np.ndarray, B_t: torch.Tensor) -> np.ndarray:
     if len(A) >= SMALL_ROWS:
         return (torch.from_numpy(A) @ B_t).numpy()
-    if len(A) == 1:  # a one-row product goes to MKL's gemv, whose sums differ: use gemm
-        return _rows_product(np.concatenate([A, A]), B_t)[:1]
+    if len(A) < MIN_GEMM_ROWS:
+        padded = np.zeros((MIN_GEMM_ROWS, A.shape[1]), A.dtype)
+        padded[:len(A)] = A
+        return _rows_product(padded, B_t)[:len(A)]
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
