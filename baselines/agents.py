@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
 from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.vec_env import (
     DummyVecEnv,
     SubprocVecEnv,
@@ -179,6 +180,23 @@ class _ProgressBar(BaseCallback):
         self.bar.close()
 
 
+def planned_timesteps(model, timesteps: int) -> tuple[int, str]:
+    """The env steps ``model.learn(timesteps)`` runs, and why they differ when they do:
+    SB3 collects whole rollouts, of ``n_steps`` per env (PPO, A2C, MaskablePPO) or
+    ``train_freq`` steps of all envs (DQN; a ``train_freq`` in episodes is not planned)."""
+    n_envs = model.get_env().num_envs
+    if isinstance(model, OnPolicyAlgorithm):
+        per = model.n_steps * n_envs
+        why = f"SB3 completes whole rollouts of n_steps {model.n_steps} x {n_envs} envs"
+    elif model.train_freq.unit.value == "step":
+        per = model.train_freq.frequency * n_envs
+        why = (f"SB3 collects train_freq {model.train_freq.frequency} steps x {n_envs} envs "
+               f"at a time")
+    else:
+        return timesteps, ""
+    return -(-timesteps // per) * per, f"{why} = {per} steps"
+
+
 def train(config: TrainConfig, out: str | Path, progress: bool = True) -> dict:
     """Train ``config`` and write ``<out>.zip``, ``<out>.json`` and ``<out>_checkpoints/``
     (checkpoints and SB3's ``evaluations.npz``); returns the JSON's content."""
@@ -204,6 +222,9 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True) -> dict:
         callbacks.append(_ProgressBar(config.timesteps))
     model = cls("MlpPolicy", envs, seed=config.seed, verbose=0, device="cpu",
                 **config.hyperparameters)
+    planned, why = planned_timesteps(model, config.timesteps)
+    if planned != config.timesteps:
+        print(f"training {planned} env steps, not {config.timesteps}: {why}", flush=True)
     start = time.perf_counter()
     threads = torch.get_num_threads()
     if isinstance(envs, CachedActionMasks) and config.n_envs > 1:  # the workers have the
@@ -217,7 +238,8 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True) -> dict:
     seconds = time.perf_counter() - start
     model.save(str(out) + ".zip")
     record = {
-        "config": asdict(config), "train_range": list(train_range),
+        "config": asdict(config), "timesteps_planned": planned,
+        "train_range": list(train_range),
         "validation_range": list(val_range), "train_seconds": seconds,
         "env_steps": int(model.num_timesteps),
         # training env steps per second of learn(): updates and evaluations included

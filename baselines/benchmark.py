@@ -108,11 +108,15 @@ def _episode(job: tuple) -> dict:
     import wsl_gym
 
     scenario, name, budget, trial, settings = job
-    key = (str(scenario), trial, repr(sorted(settings.items())))
+    observation = settings.get("observation", "v0")
+    if is_model(name):  # a model sees what it was trained on
+        observation = run_record(name).get("config", {}).get("env", {}).get("observation",
+                                                                            "v0")
+    key = (str(scenario), trial, observation, repr(sorted(settings.items())))
     if key not in _ENVS:
         _ENVS.clear()  # one env at a time: the queue is ordered by trial
         _ENVS[key] = gym.make(wsl_gym.ENV_IDS[0], scenario=scenario,
-                              **{"seed": trial, **settings})
+                              **{"seed": trial, **settings, "observation": observation})
     if is_model(name):
         from baselines.agents import load_agent
 

@@ -105,10 +105,13 @@ def test_bad_training_settings_are_refused(root):
 @pytest.mark.parametrize("algo", ["ppo", "a2c", "dqn"])
 def test_every_algorithm_trains(algo, root, tmp_path):
     hyper = {"ppo": HYPER, "a2c": {"n_steps": 8}, "dqn": {"learning_starts": 16}}[algo]
-    config = TrainConfig(algo=algo, scenario=str(root), timesteps=64, n_envs=1,
+    config = TrainConfig(algo=algo, scenario=str(root), timesteps=70, n_envs=1,
                          env={"window": 20, "budget": 3, "cross_validate": False},
                          eval_every=64, eval_episodes=1, hyperparameters=hyper)
     record = train(config, tmp_path / algo, progress=False)
-    assert record["env_steps"] >= 64
+    # SB3 rounds up to whole rollouts (64 steps for this PPO, 8 for A2C, train_freq 4 for
+    # DQN): what train announced is what SB3 ran
+    assert record["env_steps"] == record["timesteps_planned"] == {"ppo": 128, "a2c": 72,
+                                                                  "dqn": 72}[algo]
     assert (tmp_path / f"{algo}.zip").exists()
 

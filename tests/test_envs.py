@@ -49,7 +49,7 @@ def test_registered_ids_pass_both_checkers(env_id, root):
 
 
 def test_same_seed_same_actions_same_everything(root):
-    actions = [0, 1, 2, 0, 2, 1] * 6
+    actions = [0, 1, 2, 0, 2, 1] * 3  # a retrain at frame 10, CIV by both models
     a = rollout(make(root), actions, seed=3)
     b = rollout(make(root), actions, seed=3)  # its kernel rows mapped from a's disk cache
     assert len(a) == len(b)
@@ -75,7 +75,7 @@ def test_detections_are_those_of_the_current_model(root):
 
 
 def test_rewards_telescope_to_the_final_gain_minus_costs(root):
-    env = make(root, label_cost=0.3, reward_scale=10.0)
+    env = make(root, label_cost=0.3, reward_scale=10.0, cross_validate=False)
     rng = np.random.default_rng(0)
     obs, info = env.reset(seed=1)
     total, terminated = 0.0, False
@@ -203,7 +203,7 @@ def test_pickle_and_deepcopy_continue_the_same_episode(root):
 
 
 def test_vectorised_envs(root):
-    factory = functools.partial(make, root)
+    factory = functools.partial(make, root, cross_validate=False)
     for vec in (DummyVecEnv([factory, factory]),
                 SubprocVecEnv([factory, factory], start_method="forkserver")):
         vec.seed(0)
@@ -236,7 +236,7 @@ def test_pool_is_read_only_and_covers_the_stream(root):
 
 def test_query_teaches_the_detector(root):
     """Querying every frame of the window ends above the seed (the oracle direction)."""
-    env = make(root, budget=30, retrain_every=30, label_cost=0.0)
+    env = make(root, budget=30, retrain_every=30, label_cost=0.0, cross_validate=False)
     env.reset(seed=0, options={"start": 0})
     total, terminated = 0.0, False
     while not terminated:
@@ -301,3 +301,48 @@ def test_pseudo_label_negatives_on_and_near_objects_against_a_loop(root):
     assert total > 0 and near > 0
     assert (info["pseudo_negatives"], info["pseudo_negatives_on_objects"],
             info["pseudo_negatives_near_objects"]) == (total, on, near)
+
+
+def test_observation_v1_extends_v0_with_coverage_entries_as_a_replay_gives(root):
+    """v1's first 11 entries are v0's; entries 11-17 follow a loop over the episode's
+    added frames (the human's non-difficult boxes, or the confident detections), its
+    retrains and its budget."""
+    actions = [1, 2, 0, 2, 1, 0, 0, 2, 1, 2, 0, 1] * 3
+    settings = {"cross_validate": False, "score_threshold": -0.5}
+    v0 = rollout(make(root, **settings), actions, seed=4)
+    env = gym.make("wsl_gym/StreamLabeling-v1", scenario=root, **{**SETTINGS, **settings})
+    base = env.unwrapped
+    assert env.observation_space.shape == (18,)
+    obs, info = env.reset(seed=4)
+    length, every, budget = len(base._frames), SETTINGS["retrain_every"], SETTINGS["budget"]
+    counts, added, pending, last_gain = np.zeros(4), [], False, 0.0
+    for t, action in enumerate(actions):
+        np.testing.assert_array_equal(obs[:11], v0[t][0])
+        d, frame = base._detections, base._stream.frames[int(base._frames[t])]
+        top = np.minimum(counts[d.labels[:5]] / 10, 1.0)
+        x = base._image_features[info["frame_index"]].astype(np.float64)
+        novelty = 1.0
+        if added:
+            features = base._image_features[added].astype(np.float64)
+            novelty -= (features @ x / (np.linalg.norm(features, axis=1)
+                                        * np.linalg.norm(x))).max()
+        expected = [top[0] if len(top) else 0.0, top.mean() if len(top) else 0.0,
+                    (counts > 0).mean(), novelty, np.clip(10 * last_gain, -1, 1),
+                    base._queries / budget - t / length,
+                    (min(length, (t // every + 1) * every) - t) / every]
+        np.testing.assert_allclose(obs[11:], expected, atol=1e-5)
+        queried = action == 1 and info["budget_left"] > 0
+        confident = d.labels[d.scores >= -0.5]
+        if queried:
+            counts += np.bincount(frame.labels[~frame.difficult], minlength=4)
+        elif action == 2 and len(confident):
+            counts += np.bincount(confident, minlength=4)
+        if queried or (action == 2 and len(confident)):
+            added.append(info["frame_index"])
+            pending = True
+        obs, reward, terminated, _, info = env.step(action)
+        if pending and (t + 1) % every == 0:
+            last_gain, pending = info["ap_gain"], False
+        if terminated:
+            break
+    assert len(added) > 3 and last_gain != 0.0 and (counts > 0).all()

@@ -13,11 +13,12 @@ from baselines.policies import AdaptiveWindow, Combined, KMeans, SSPositives, Su
 @pytest.fixture(scope="module")
 def env(tiny_features):
     return gym.make(wsl_gym.ENV_IDS[0], scenario=tiny_features[0].root, budget=4,
-                    retrain_every=20)
+                    retrain_every=10, window=20)  # CIV costs ~1.5 s a frame
 
 
 def test_supervised_keeps_the_seed(env):
-    row = run_episode(Supervised(), env, seed=0)
+    policy = Supervised()
+    row = run_episode(policy, env, seed=0, options=policy.episode_options())
     assert row["queries_used"] == 0 and row["map_val"] == env.unwrapped._seed_map_val
     assert row["return"] == 0.0
 
@@ -25,8 +26,9 @@ def test_supervised_keeps_the_seed(env):
 @pytest.mark.parametrize("make_policy", [lambda: KMeans(seed=0),
                                          lambda: Combined(AdaptiveWindow(0.5), SSPositives())])
 def test_policies_spend_at_most_the_budget_and_repeat(env, make_policy):
-    a = run_episode(make_policy(), env, seed=1)
-    b = run_episode(make_policy(), env, seed=1)
+    a, b = make_policy(), make_policy()
+    a = run_episode(a, env, seed=1, options=a.episode_options())  # CIV for SS policies only
+    b = run_episode(b, env, seed=1, options=b.episode_options())
     assert a["queries_used"] <= 4 and len(a["queried_frames"]) == a["queries_used"]
     for key in ("map_val", "map_test", "queries_used", "queried_frames", "return"):
         assert a[key] == b[key]

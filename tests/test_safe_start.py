@@ -50,20 +50,17 @@ def _check(code: int, out: str, err: str, what: str) -> str:
     return out
 
 
-@pytest.mark.parametrize("how", ["file", "stdin"])
-def test_unguarded_script_makes_a_preset_on_a_fresh_home(tmp_path, how):
+def test_unguarded_script_piped_to_python_makes_a_preset_on_a_fresh_home(tmp_path):
     home = tmp_path / "home"  # empty: the preset is rendered, prepared and fitted here
-    script = tmp_path / "first_try.py"
-    script.write_text(UNGUARDED)
-    command = [sys.executable, str(script) if how == "file" else "-"]
-    run = subprocess.run(command, input=None if how == "file" else UNGUARDED,
-                         capture_output=True, text=True, cwd=tmp_path, env=_env(home),
+    run = subprocess.run([sys.executable, "-"], input=UNGUARDED, capture_output=True,
+                         text=True, cwd=tmp_path, env=_env(home, threads=None),
                          timeout=TIMEOUT)
-    _check(run.returncode, run.stdout, run.stderr, f"the unguarded script ({how})")
+    _check(run.returncode, run.stdout, run.stderr, "the unguarded script (stdin)")
     assert is_intact(home / "scenarios" / "tiny", get_preset("tiny"), 0)
 
 
 def test_two_processes_making_the_same_preset_at_once_share_the_work(tmp_path):
+    """The unguarded script saved as a file, run twice at once on a fresh home."""
     home = tmp_path / "home"
     script = tmp_path / "first_try.py"
     script.write_text(UNGUARDED)
@@ -79,6 +76,7 @@ def test_two_processes_making_the_same_preset_at_once_share_the_work(tmp_path):
         for p in procs:
             p.kill()
     assert outs[0] == outs[1]
+    assert is_intact(home / "scenarios" / "tiny", get_preset("tiny"), 0)
     features = home / "scenarios" / "tiny" / "features"
     assert not (features / "chunks").exists()
     assert len(list(features.glob("seed-detector-*.pkl"))) == 1

@@ -2,6 +2,8 @@
 
 __version__ = "0.1.0"
 
+import warnings
+
 from gymnasium.envs.registration import register
 
 from wsl_gym import _fork, _threads
@@ -9,10 +11,18 @@ from wsl_gym import _fork, _threads
 _fork.register()  # forked workers (AsyncVectorEnv's default) run torch on one thread
 _threads.single_threaded_numpy_blas()  # torch's threads do the large products
 
-ENV_IDS = ("wsl_gym/StreamLabeling-v0", "wsl_gym/StreamLabelingSmallShift-v0")
-"""The registered environment ids (large-shift and small-shift presets by default)."""
+ENV_IDS = ("wsl_gym/StreamLabeling-v0", "wsl_gym/StreamLabelingSmallShift-v0",
+           "wsl_gym/StreamLabeling-v1", "wsl_gym/StreamLabelingSmallShift-v1")
+"""The registered environment ids (large-shift and small-shift presets by default); v1's
+observation adds class coverage, novelty and pace to v0's (``observation="v1"``)."""
 
-for _id, _scenario in zip(ENV_IDS, ("large-shift", "small-shift"), strict=True):
+for _id in ENV_IDS:
     register(id=_id, entry_point="wsl_gym.envs.stream_labeling:StreamLabelingEnv",
              vector_entry_point="wsl_gym.envs.vector:StreamLabelingVectorEnv",
-             kwargs={"scenario": _scenario})
+             kwargs={"scenario": "small-shift" if "SmallShift" in _id else "large-shift",
+                     "observation": _id[-2:]})
+
+# v0 stays a supported id (the paper's observation), not an outdated one: no "out of date,
+# consider upgrading to v1" warning from gym.make for it
+warnings.filterwarnings("ignore", message=r".*The environment wsl_gym/StreamLabeling\w*-v0 "
+                        r"is out of date", category=DeprecationWarning)

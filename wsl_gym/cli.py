@@ -210,7 +210,7 @@ ALGO_HELP = "ppo, a2c, dqn or maskable_ppo (default; sb3-contrib, uses the actio
 def _env_settings(args: argparse.Namespace) -> dict:
     return {"window": args.window, "budget": args.budget, "pseudo_label": args.pseudo_label,
             "cross_validate": not (args.no_civ or args.query_only),
-            "allow_pseudo_label": not args.query_only}
+            "allow_pseudo_label": not args.query_only, "observation": args.observation}
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -345,6 +345,9 @@ def _add_env_arguments(p: argparse.ArgumentParser) -> None:
                    help="no CIV in the observation (faster; pseudo-labels then go unchecked)")
     p.add_argument("--query-only", action="store_true",
                    help="an AL agent: no pseudo-label action (masked) and no CIV")
+    p.add_argument("--observation", default="v0", choices=["v0", "v1"],
+                   help="the env's observation: v0 (11 entries) or v1 (18: with class "
+                   "coverage, novelty and pace; the -v1 ids)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -62,8 +62,9 @@ class StreamLabelingConfig:
     episode's end (``info`` then has no ``map_test``; ~0.1 s on a 500-frame test split, which
     training never reads). ``device``: where CIV's feature extractor, the kernel rows and
     the detector's products over many frames run (``"cpu"``, or ``"cuda"`` where torch has
-    a GPU; results move in the last bits across devices). ``detector``, ``civ``: their
-    configs.
+    a GPU; results move in the last bits across devices). ``observation``: ``"v0"`` (11
+    entries) or ``"v1"`` (those and 7 of class coverage, novelty and pace), what the ids
+    ``-v0`` and ``-v1`` set. ``detector``, ``civ``: their configs.
     """
 
     budget: int = 20
@@ -79,6 +80,7 @@ class StreamLabelingConfig:
     allow_pseudo_label: bool = True
     report_test: bool = True
     device: str = "cpu"
+    observation: Literal["v0", "v1"] = "v0"
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     civ: CIVConfig = field(default_factory=CIVConfig)
 
@@ -96,6 +98,9 @@ class StreamLabelingConfig:
                 len(self.stream_range) == 2 and 0 <= self.stream_range[0] < self.stream_range[1]):
             raise ValueError(f"stream_range must be (start, stop) with 0 <= start < stop "
                              f"(found {self.stream_range})")
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {sorted(OBSERVATIONS)} "
+                             f"(found {self.observation!r})")
         checked_device(self.device)
 
 
@@ -117,9 +122,24 @@ OBSERVATION_NAMES = (
     "max_score", "mean_top5_score", "n_confident", "class_entropy", "civ_score",
     "civ_passed", "al_candidate", "novelty", "since_last_query", "budget_left", "progress",
 )
-_LOW = np.array([-2, -2, 0, 0, 0, 0, 0, 0, 0, 0, 0], dtype=np.float32)
-_HIGH = np.array([2, 2, 1, 1, 2, 1, 1, 1, 1, 1, 1], dtype=np.float32)
+V1_NAMES = ("top_class_labels", "top5_class_labels", "classes_covered", "novelty_added",
+            "last_gain", "budget_pace", "to_retrain")
+"""The entries ``observation="v1"`` adds after v0's (see :class:`StreamLabelingEnv`)."""
+OBSERVATIONS = {
+    "v0": (np.array([-2, -2, 0, 0, 0, 0, 0, 0, 0, 0, 0], dtype=np.float32),
+           np.array([2, 2, 1, 1, 2, 1, 1, 1, 1, 1, 1], dtype=np.float32)),
+}
+OBSERVATIONS["v1"] = tuple(np.concatenate([v0, np.array(extra, np.float32)])
+                           for v0, extra in zip(OBSERVATIONS["v0"],
+                                                ([0, 0, 0, 0, -1, -1, 0], [1] * 7),
+                                                strict=True))
+"""``observation`` setting -> the observation's (low, high) bounds."""
 MAX_CONFIDENT = 10
+LABELS_SCALE = 10
+"""v1's label counts are divided by this (and clipped to 1): 10 labels of a class count as
+plenty at the budgets of the paper (5-80 queries)."""
+GAIN_SCALE = 10
+"""v1's ``last_gain`` is the mAP gain times this, clipped to [-1, 1] (0.1 mAP is large)."""
 RENDER_WIDTH = 480
 """``render`` upscales frames by an integer factor to at least this width."""
 RENDER_DETECTIONS = 5
@@ -155,6 +175,25 @@ class StreamLabelingEnv(gym.Env):
     8     since_last_query    frames since the last query / episode length ([0, 1])
     9     budget_left         budget left / budget (0 with a zero budget)
     10    progress            frames seen / episode length
+    ====  ==================  =========================================================
+
+    **Observation v1** (``observation="v1"``, the ``-v1`` ids) ``Box(18,)``: v0's 11, then
+    what the labels added so far cover (queried boxes are the human's; pseudo-labels the
+    detector's own confident detections, their classes its own):
+
+    ====  ==================  =========================================================
+    11    top_class_labels    labels added so far of the class of the frame's best
+                              detection, / 10, clipped ([0, 1]; 0 without detections)
+    12    top5_class_labels   the same, averaged over its 5 best detections' classes
+    13    classes_covered     classes with at least one added label / classes
+    14    novelty_added       1 - max cosine similarity of the frame's image feature to
+                              every frame added so far, queried or pseudo-labeled (1
+                              before the first)
+    15    last_gain           the last retrain's val mAP gain x 10, clipped ([-1, 1]; 0
+                              before the first retrain)
+    16    budget_pace         budget used / budget - progress: > 0 ahead of an even
+                              pace ([-1, 1]; 0 with a zero budget)
+    17    to_retrain          frames left before the next retrain / retrain_every
     ====  ==================  =========================================================
 
     **Reward** at each retrain (every ``retrain_every`` frames and at the episode's end,
@@ -212,7 +251,8 @@ class StreamLabelingEnv(gym.Env):
         self.scenario_arg = scenario
         self._load()
         self.action_space = spaces.Discrete(len(Action))
-        self.observation_space = spaces.Box(_LOW, _HIGH, dtype=np.float32)
+        self._low, self._high = OBSERVATIONS[self.config.observation]
+        self.observation_space = spaces.Box(self._low, self._high, dtype=np.float32)
 
     def _load(self) -> None:
         cfg = self.config
@@ -285,6 +325,10 @@ class StreamLabelingEnv(gym.Env):
         # image features of the queried frames and their norms, for the novelty entry
         self._queried_features = np.zeros((0, self._image_features.shape[1]), np.float32)
         self._queried_norms = np.zeros(0, np.float32)
+        # v1: labels added per class, the frames added (queried or pseudo-labeled), last gain
+        self._class_labels = np.zeros(len(self.scenario.class_names), np.int64)
+        self._added_frames: list[int] = []
+        self._last_gain = 0.0
         self._last_action: int | None = None
         self._observe()
         return self._obs.copy(), self._info(0.0, False)
@@ -318,13 +362,32 @@ class StreamLabelingEnv(gym.Env):
             novelty = 1.0
         since = self._t - self._last_query if self._last_query >= 0 else self._t
         budget = self._episode.budget
-        obs = np.array([
+        obs = [
             top[0] if len(top) else -2.0, top.mean() if len(top) else -2.0,
             confident.sum() / MAX_CONFIDENT, entropy, civ_score, civ_passed,
             float(not confident.any()), novelty, since / length,
             (budget - self._queries) / budget if budget else 0.0, self._t / length,
-        ], dtype=np.float32)
-        self._obs = np.clip(obs, _LOW, _HIGH)
+        ]
+        if self.config.observation == "v1":
+            obs += self._coverage_entries(det, x)
+        self._obs = np.clip(np.array(obs, dtype=np.float32), self._low, self._high)
+
+    def _coverage_entries(self, det: Detections, x: np.ndarray) -> list[float]:
+        """v1's entries 11-17 of the current frame (detections ``det``, image feature ``x``)."""
+        labels = self._class_labels[det.labels[:5]] / LABELS_SCALE
+        if self._added_frames:
+            added = self._image_features[self._added_frames]
+            sims = added @ x / (np.linalg.norm(added, axis=1) * np.linalg.norm(x) + 1e-12)
+            novelty = 1.0 - float(sims.max())
+        else:
+            novelty = 1.0
+        budget, length, every = self._episode.budget, len(self._frames), self.config.retrain_every
+        pace = self._queries / budget - self._t / length if budget else 0.0
+        next_retrain = min(length, (self._t // every + 1) * every)
+        return [min(labels[0], 1.0) if len(labels) else 0.0,
+                float(np.minimum(labels, 1.0).mean()) if len(labels) else 0.0,
+                float((self._class_labels > 0).mean()), novelty,
+                GAIN_SCALE * self._last_gain, pace, (next_retrain - self._t) / every]
 
     def _frame_detections(self, t: int) -> Detections:
         """The current model's detections of the episode's frame ``t``. The model changes
@@ -375,7 +438,9 @@ class StreamLabelingEnv(gym.Env):
         if not self.action_masks()[action]:
             action, self._step_invalid = Action.SKIP, True
         if action == Action.QUERY:
-            self.detector.add(self._stream.ground_truth(i))
+            examples = self._stream.ground_truth(i)
+            self.detector.add(examples)
+            self._count_added(i, examples.positive_labels)
             self._queries += 1
             self._last_query = self._t
             x = self._image_features[i]
@@ -387,6 +452,7 @@ class StreamLabelingEnv(gym.Env):
             examples = self._stream.pseudo(i, self._detections, cfg.score_threshold)
             if len(examples.positive_labels):
                 self.detector.add(examples, mode=self._episode.pseudo_label)
+                self._count_added(i, examples.positive_labels)
                 self._pseudo += 1
                 self._pending = True
                 self._count_pseudo_label_quality(i)
@@ -399,6 +465,11 @@ class StreamLabelingEnv(gym.Env):
             return True
         return False
 
+    def _count_added(self, i: int, labels: np.ndarray) -> None:
+        """v1's record of frame ``i`` added with boxes of classes ``labels``."""
+        self._class_labels += np.bincount(labels, minlength=len(self._class_labels))
+        self._added_frames.append(i)
+
     def _wants_test_report(self) -> bool:
         return self._t == len(self._frames) and self.config.report_test
 
@@ -410,6 +481,7 @@ class StreamLabelingEnv(gym.Env):
         gain = 0.0
         if new_map is not None:
             gain, self._map_val = new_map - self._map_val, new_map
+            self._last_gain = gain
         reward = -self._step_cost + self.config.reward_scale * gain
         info = self._info(gain, self._step_invalid)
         terminated = self._t == len(self._frames)
@@ -545,4 +617,5 @@ _EPISODE_KEYS = ("_episode", "_frames", "_t", "_map_val", "_queries", "_pseudo",
                  "_negatives_on_objects", "_negatives_near_objects", "_pseudo_boxes",
                  "_pseudo_boxes_correct", "_pseudo_objects", "_pending",
                  "_last_query", "_queried_features", "_queried_norms", "_last_action",
-                 "_detections", "_obs", "_retrained")
+                 "_detections", "_obs", "_retrained", "_class_labels", "_added_frames",
+                 "_last_gain")
