@@ -6,6 +6,7 @@ import json
 import sys
 
 import pytest
+from civ_settings import FEW_TRIALS
 
 from baselines.benchmark import paper_policies, run_benchmark, table1
 
@@ -14,7 +15,7 @@ POLICIES = ["supervised", "fixed-window", "adaptive-window+ss-positives"]
 
 def test_rerun_gives_the_same_numbers_and_all_files(tiny_features, tmp_path):
     root = tiny_features[0].root
-    settings = {"retrain_every": 10, "stream_range": (0, 20)}  # CIV costs ~1.5 s a frame
+    settings = {"retrain_every": 10, "stream_range": (0, 20), "civ": FEW_TRIALS}
     a = run_benchmark([root], 1, [2], tmp_path / "a", jobs=1, settings=settings,
                       policies=POLICIES, progress=False)
     b = run_benchmark([root], 1, [2], tmp_path / "b", jobs=1, settings=settings,

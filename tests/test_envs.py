@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from civ_settings import FEW_TRIALS
 from gymnasium.utils.env_checker import check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
@@ -17,7 +18,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 import wsl_gym
 from wsl_gym.envs import Action, StreamLabelingEnv
 
-SETTINGS = {"budget": 5, "retrain_every": 10, "window": 30}
+SETTINGS = {"budget": 5, "retrain_every": 10, "window": 30, "civ": FEW_TRIALS}
 
 
 @pytest.fixture(scope="module")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 import pytest
+from civ_settings import FEW_TRIALS
 
 import wsl_gym
 from baselines.evaluation import run_episode
@@ -13,7 +14,7 @@ from baselines.policies import AdaptiveWindow, Combined, KMeans, SSPositives, Su
 @pytest.fixture(scope="module")
 def env(tiny_features):
     return gym.make(wsl_gym.ENV_IDS[0], scenario=tiny_features[0].root, budget=4,
-                    retrain_every=10, window=20)  # CIV costs ~1.5 s a frame
+                    retrain_every=10, window=20, civ=FEW_TRIALS)
 
 
 def test_supervised_keeps_the_seed(env):

@@ -50,31 +50,16 @@ def _check(code: int, out: str, err: str, what: str) -> str:
     return out
 
 
-def test_unguarded_script_piped_to_python_makes_a_preset_on_a_fresh_home(tmp_path):
-    home = tmp_path / "home"  # empty: the preset is rendered, prepared and fitted here
-    run = subprocess.run([sys.executable, "-"], input=UNGUARDED, capture_output=True,
-                         text=True, cwd=tmp_path, env=_env(home, threads=None),
-                         timeout=TIMEOUT)
-    _check(run.returncode, run.stdout, run.stderr, "the unguarded script (stdin)")
+def test_unguarded_script_piped_to_python_makes_a_preset_on_a_fresh_home(started):
+    home = started["home_stdin"]
+    _check(*_finish(started["stdin"]), "the unguarded script (stdin)")
     assert is_intact(home / "scenarios" / "tiny", get_preset("tiny"), 0)
 
 
-def test_two_processes_making_the_same_preset_at_once_share_the_work(tmp_path):
+def test_two_processes_making_the_same_preset_at_once_share_the_work(started):
     """The unguarded script saved as a file, run twice at once on a fresh home."""
-    home = tmp_path / "home"
-    script = tmp_path / "first_try.py"
-    script.write_text(UNGUARDED)
-    procs = [subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=_env(home))
-             for _ in range(2)]
-    try:
-        outs = []
-        for k, p in enumerate(procs):
-            out, err = p.communicate(timeout=TIMEOUT)
-            outs.append(_check(p.returncode, out, err, f"process {k}"))
-    finally:
-        for p in procs:
-            p.kill()
+    home = started["home_pair"]
+    outs = [_check(*_finish(p), f"process {k}") for k, p in enumerate(started["pair"])]
     assert outs[0] == outs[1]
     assert is_intact(home / "scenarios" / "tiny", get_preset("tiny"), 0)
     features = home / "scenarios" / "tiny" / "features"
@@ -109,11 +94,43 @@ VECTOR = textwrap.dedent("""\
 """)
 
 
-def test_async_vector_env_with_forked_workers_steps_like_a_sync_one(tiny_features, tmp_path):
-    run = subprocess.run([sys.executable, "-", str(tiny_features[0].root)], input=VECTOR,
-                         capture_output=True, text=True, cwd=tmp_path,
-                         env=_env(tmp_path, threads=None), timeout=300)
-    out = _check(run.returncode, run.stdout, run.stderr, "make_vec(vectorization_mode='async')")
+@pytest.fixture(scope="module")
+def started(tiny_features, tmp_path_factory):
+    """This module's subprocesses, all started at once (they overlap on the cores; each
+    test awaits its own): the unguarded script piped to ``python -`` on a fresh home, the
+    same script saved as a file and run twice at once on another, and the forked vector
+    env on the prepared ``tiny``."""
+    tmp = tmp_path_factory.mktemp("safe_start")
+    script = tmp / "first_try.py"
+    script.write_text(UNGUARDED)
+    vector = tmp / "vector.py"
+    vector.write_text(VECTOR)
+    runs = {"home_stdin": tmp / "home_stdin", "home_pair": tmp / "home_pair"}
+
+    def popen(args, home, threads=1, stdin_text: Path | None = None):
+        """A started ``python ARGS``, its stdin the text of ``stdin_text`` when given."""
+        with open(stdin_text or os.devnull) as stdin:  # the child keeps its own copy
+            return subprocess.Popen([sys.executable, *map(str, args)], stdin=stdin,
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                    text=True, cwd=tmp, env=_env(home, threads))
+
+    runs["stdin"] = popen(["-"], runs["home_stdin"], stdin_text=script)  # no __main__ file
+    runs["pair"] = [popen([script], runs["home_pair"]) for _ in range(2)]
+    runs["vector"] = popen(["-", tiny_features[0].root], tmp, threads=None, stdin_text=vector)
+    yield runs
+    for p in (runs["stdin"], *runs["pair"], runs["vector"]):
+        p.kill()
+        p.communicate()
+
+
+def _finish(p: subprocess.Popen) -> tuple[int, str, str]:
+    """Exit code, stdout and stderr of a started subprocess, within ``TIMEOUT``."""
+    out, err = p.communicate(timeout=TIMEOUT)
+    return p.returncode, out, err
+
+
+def test_async_vector_env_with_forked_workers_steps_like_a_sync_one(started):
+    out = _check(*_finish(started["vector"]), "make_vec(vectorization_mode='async')")
     assert "same as in-process True" in out, out
 
 

@@ -64,7 +64,8 @@ class StreamLabelingConfig:
     the detector's products over many frames run (``"cpu"``, or ``"cuda"`` where torch has
     a GPU; results move in the last bits across devices). ``observation``: ``"v0"`` (11
     entries) or ``"v1"`` (those and 7 of class coverage, novelty and pace), what the ids
-    ``-v0`` and ``-v1`` set. ``detector``, ``civ``: their configs.
+    ``-v0`` and ``-v1`` set. ``detector``, ``civ``: their configs (or dicts of their
+    fields, as JSON settings give them).
     """
 
     budget: int = 20
@@ -244,6 +245,9 @@ class StreamLabelingEnv(gym.Env):
         if unknown:
             raise TypeError(f"unknown StreamLabelingEnv settings {unknown}; the settings are "
                             f"{sorted(names)}")
+        for name, cls in (("detector", DetectorConfig), ("civ", CIVConfig)):
+            if isinstance(overrides.get(name), dict):
+                overrides[name] = cls(**overrides[name])
         self.config = replace(StreamLabelingConfig(), **overrides)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array' (found {render_mode!r})")
