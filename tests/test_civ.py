@@ -89,9 +89,9 @@ def test_batched_trials_match_the_one_at_a_time_reference(setting, tmp_path):
     verdicts: the seed's confident detections on stream frames (threshold -0.2)."""
     scenario, feats, det, extractor = setting
     stream = det.bank(feats["stream"], scenario.stream)
-    civ = CrossImageValidator(extractor, scenario.labeled, CIVConfig(threshold=-0.2,
-                                                                     max_detections=2),
-                              tmp_path)
+    civ = CrossImageValidator(extractor, scenario.labeled,
+                              CIVConfig(threshold=-0.2, max_detections=2, trials=3,
+                                        min_successes=2), tmp_path)
     checked = 0
     for i in range(0, len(stream), 3):
         d = det.predict(stream, i)

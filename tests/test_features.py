@@ -83,9 +83,8 @@ def tiny_copy(tiny_dir, tmp_path):
     return root
 
 
-def test_cache_round_trip(extractor, tiny_copy):
-    scenario = load_scenario(tiny_copy)
-    prepare_features(scenario, extractor, progress=False)
+def test_cache_round_trip(extractor, tiny_features):
+    scenario, _ = tiny_features  # prepared by prepare_features with the default extractor
     feats = load_features(scenario, extractor.fingerprint())
     for split, f in feats.items():
         frames = scenario.splits[split]
@@ -140,11 +139,14 @@ def test_bad_image_is_named_and_earlier_batches_are_kept(extractor, tiny_copy):
     assert (tiny_copy / "features" / "val.roi_features.npy").exists()
 
 
-def test_stale_or_missing_cache_is_refused(extractor, tiny_copy):
-    scenario = load_scenario(tiny_copy)
+def test_stale_or_missing_cache_is_refused(tiny_copy, tiny_features, tmp_path):
     with pytest.raises(CacheError, match="wsl-gym prepare"):
-        load_features(scenario)
-    prepare_features(scenario, extractor, progress=False)
+        load_features(load_scenario(tiny_copy))
+    prepared = tmp_path / "prepared"  # a copy of the session's, features included
+    shutil.copytree(tiny_features[0].root, prepared,
+                    ignore=shutil.ignore_patterns("civ", "seed-detector-*"))
+    scenario = load_scenario(prepared)
+    load_features(scenario)
     other = FeatureExtractor(ExtractorConfig(roi_maps=(("stride16", 2),)))
     with pytest.raises(CacheError, match="another extractor"):
         load_features(scenario, other.fingerprint())

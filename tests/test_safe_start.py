@@ -15,6 +15,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from conftest import FRESH_STARTS
 
 from wsl_gym.data import load_scenario
 from wsl_gym.data.synthetic import generate, get_preset, is_intact, make_scenario
@@ -50,25 +51,6 @@ def _check(code: int, out: str, err: str, what: str) -> str:
     return out
 
 
-def test_unguarded_script_piped_to_python_makes_a_preset_on_a_fresh_home(started):
-    home = started["home_stdin"]
-    _check(*_finish(started["stdin"]), "the unguarded script (stdin)")
-    assert is_intact(home / "scenarios" / "tiny", get_preset("tiny"), 0)
-
-
-def test_two_processes_making_the_same_preset_at_once_share_the_work(started):
-    """The unguarded script saved as a file, run twice at once on a fresh home."""
-    home = started["home_pair"]
-    outs = [_check(*_finish(p), f"process {k}") for k, p in enumerate(started["pair"])]
-    assert outs[0] == outs[1]
-    assert is_intact(home / "scenarios" / "tiny", get_preset("tiny"), 0)
-    features = home / "scenarios" / "tiny" / "features"
-    assert not (features / "chunks").exists()
-    assert len(list(features.glob("seed-detector-*.pkl"))) == 1
-    manifest = json.loads((features / "manifest.json").read_text())
-    assert all(entry["complete"] for entry in manifest["splits"].values())
-
-
 VECTOR = textwrap.dedent("""\
     import sys
     import numpy as np, gymnasium as gym, torch, wsl_gym
@@ -94,43 +76,86 @@ VECTOR = textwrap.dedent("""\
 """)
 
 
-@pytest.fixture(scope="module")
-def started(tiny_features, tmp_path_factory):
-    """This module's subprocesses, all started at once (they overlap on the cores; each
-    test awaits its own): the unguarded script piped to ``python -`` on a fresh home, the
-    same script saved as a file and run twice at once on another, and the forked vector
-    env on the prepared ``tiny``."""
-    tmp = tmp_path_factory.mktemp("safe_start")
+class _Run:
+    """A started ``python ARGS`` (its stdin the text of ``stdin_text`` when given), its
+    output in files (no pipe to fill while it runs beside other tests)."""
+
+    def __init__(self, folder: Path, args: list, home: Path, threads: int | None = 1,
+                 stdin_text: str | None = None) -> None:
+        folder.mkdir(parents=True)
+        self.out, self.err = folder / "stdout", folder / "stderr"
+        script = folder / "stdin.py"
+        script.write_text(stdin_text or "")
+        with open(script) as stdin, open(self.out, "w") as out, open(self.err, "w") as err:
+            self.process = subprocess.Popen([sys.executable, *map(str, args)], stdin=stdin,
+                                            stdout=out, stderr=err, text=True, cwd=folder,
+                                            env=_env(home, threads))
+
+    def finish(self) -> tuple[int, str, str]:
+        """Exit code, stdout and stderr, within ``TIMEOUT``."""
+        code = self.process.wait(timeout=TIMEOUT)
+        return code, self.out.read_text(), self.err.read_text()
+
+    def kill(self) -> None:
+        self.process.kill()
+        self.process.wait()
+
+
+def start_fresh_homes(tmp: Path) -> dict:
+    """The fresh-machine runs, started at once: the unguarded script piped to ``python
+    -`` (no ``__main__`` file) on one empty home, and saved as a file and run twice at once
+    on another. ``tests/conftest.py`` starts them when the session collects this module,
+    so that they run beside the rest of the suite (each is ~40 s of one core)."""
     script = tmp / "first_try.py"
     script.write_text(UNGUARDED)
-    vector = tmp / "vector.py"
-    vector.write_text(VECTOR)
     runs = {"home_stdin": tmp / "home_stdin", "home_pair": tmp / "home_pair"}
+    runs["stdin"] = _Run(tmp / "stdin", ["-"], runs["home_stdin"], stdin_text=UNGUARDED)
+    runs["pair"] = [_Run(tmp / f"file{k}", [script], runs["home_pair"]) for k in range(2)]
+    return runs
 
-    def popen(args, home, threads=1, stdin_text: Path | None = None):
-        """A started ``python ARGS``, its stdin the text of ``stdin_text`` when given."""
-        with open(stdin_text or os.devnull) as stdin:  # the child keeps its own copy
-            return subprocess.Popen([sys.executable, *map(str, args)], stdin=stdin,
-                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                    text=True, cwd=tmp, env=_env(home, threads))
 
-    runs["stdin"] = popen(["-"], runs["home_stdin"], stdin_text=script)  # no __main__ file
-    runs["pair"] = [popen([script], runs["home_pair"]) for _ in range(2)]
-    runs["vector"] = popen(["-", tiny_features[0].root], tmp, threads=None, stdin_text=vector)
+def stop(runs: dict) -> None:
+    """Kill whatever of ``runs`` still runs."""
+    for run in (runs["stdin"], *runs["pair"], *runs.get("vector", [])):
+        run.kill()
+
+
+@pytest.fixture(scope="module")
+def started(request, tiny_features, tmp_path_factory):
+    """The fresh-home runs (started at collection by conftest, or now) and the forked
+    vector env on the prepared ``tiny``, started now."""
+    tmp = tmp_path_factory.mktemp("safe_start")
+    runs = request.config.stash.get(FRESH_STARTS, None)
+    own = runs is None
+    if own:
+        runs = start_fresh_homes(tmp)
+    runs["vector"] = [_Run(tmp / "vector", ["-", tiny_features[0].root], tmp, threads=None,
+                           stdin_text=VECTOR)]
     yield runs
-    for p in (runs["stdin"], *runs["pair"], runs["vector"]):
-        p.kill()
-        p.communicate()
+    stop(runs) if own else runs.pop("vector")[0].kill()
 
 
-def _finish(p: subprocess.Popen) -> tuple[int, str, str]:
-    """Exit code, stdout and stderr of a started subprocess, within ``TIMEOUT``."""
-    out, err = p.communicate(timeout=TIMEOUT)
-    return p.returncode, out, err
+def test_unguarded_script_piped_to_python_makes_a_preset_on_a_fresh_home(started):
+    home = started["home_stdin"]
+    _check(*started["stdin"].finish(), "the unguarded script (stdin)")
+    assert is_intact(home / "scenarios" / "tiny", get_preset("tiny"), 0)
+
+
+def test_two_processes_making_the_same_preset_at_once_share_the_work(started):
+    """The unguarded script saved as a file, run twice at once on a fresh home."""
+    home = started["home_pair"]
+    outs = [_check(*run.finish(), f"process {k}") for k, run in enumerate(started["pair"])]
+    assert outs[0] == outs[1]
+    assert is_intact(home / "scenarios" / "tiny", get_preset("tiny"), 0)
+    features = home / "scenarios" / "tiny" / "features"
+    assert not (features / "chunks").exists()
+    assert len(list(features.glob("seed-detector-*.pkl"))) == 1
+    manifest = json.loads((features / "manifest.json").read_text())
+    assert all(entry["complete"] for entry in manifest["splits"].values())
 
 
 def test_async_vector_env_with_forked_workers_steps_like_a_sync_one(started):
-    out = _check(*_finish(started["vector"]), "make_vec(vectorization_mode='async')")
+    out = _check(*started["vector"][0].finish(), "make_vec(vectorization_mode='async')")
     assert "same as in-process True" in out, out
 
 
