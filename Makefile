@@ -8,20 +8,24 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 
+# pip would byte-compile every installed file (78 s of a 123 s install here); instead the
+# runs below compile what they import, once, even where PYTHONDONTWRITEBYTECODE is set
+COMPILING := env -u PYTHONDONTWRITEBYTECODE
+
 $(VENV)/.installed: $(BIN)/python pyproject.toml
-	$(BIN)/pip install --quiet -e .
+	$(BIN)/pip install --quiet --no-compile -e .
 	touch $@
 
 $(VENV)/.installed-dev: $(BIN)/python pyproject.toml Makefile
-	$(BIN)/pip install --quiet -e ".[dev,distributed]"
+	$(BIN)/pip install --quiet --no-compile -e ".[dev,distributed]"
 	touch $@
 
 demo: $(VENV)/.installed
-	$(BIN)/wsl-gym demo
+	$(COMPILING) $(BIN)/wsl-gym demo
 
 test: $(VENV)/.installed-dev
 	$(BIN)/ruff check wsl_gym baselines tests benchmarks
-	$(BIN)/python -m pytest
+	$(COMPILING) $(BIN)/python -m pytest
 
 lint: $(VENV)/.installed-dev
 	$(BIN)/ruff check wsl_gym baselines tests benchmarks

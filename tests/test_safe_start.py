@@ -15,7 +15,6 @@ import textwrap
 from pathlib import Path
 
 import pytest
-from conftest import FRESH_STARTS
 
 from wsl_gym.data import load_scenario
 from wsl_gym.data.synthetic import generate, get_preset, is_intact, make_scenario
@@ -78,7 +77,7 @@ VECTOR = textwrap.dedent("""\
 
 class _Run:
     """A started ``python ARGS`` (its stdin the text of ``stdin_text`` when given), its
-    output in files (no pipe to fill while it runs beside other tests)."""
+    output in files (no pipe that fills up while it waits for its test)."""
 
     def __init__(self, folder: Path, args: list, home: Path, threads: int | None = 1,
                  stdin_text: str | None = None) -> None:
@@ -101,38 +100,24 @@ class _Run:
         self.process.wait()
 
 
-def start_fresh_homes(tmp: Path) -> dict:
-    """The fresh-machine runs, started at once: the unguarded script piped to ``python
-    -`` (no ``__main__`` file) on one empty home, and saved as a file and run twice at once
-    on another. ``tests/conftest.py`` starts them when the session collects this module,
-    so that they run beside the rest of the suite (each is ~40 s of one core)."""
+@pytest.fixture(scope="module")
+def started(tiny_features, tmp_path_factory):
+    """This module's subprocesses, started at once (they overlap on the cores; each test
+    awaits its own): the unguarded script piped to ``python -`` (no ``__main__`` file) on
+    one empty home, the same script saved as a file and run twice at once on another, and
+    the forked vector env on the prepared ``tiny``. (Started instead as the session
+    begins, beside the other tests, they made the suite slower: 5 threads on 2 cores.)"""
+    tmp = tmp_path_factory.mktemp("safe_start")
     script = tmp / "first_try.py"
     script.write_text(UNGUARDED)
     runs = {"home_stdin": tmp / "home_stdin", "home_pair": tmp / "home_pair"}
     runs["stdin"] = _Run(tmp / "stdin", ["-"], runs["home_stdin"], stdin_text=UNGUARDED)
     runs["pair"] = [_Run(tmp / f"file{k}", [script], runs["home_pair"]) for k in range(2)]
-    return runs
-
-
-def stop(runs: dict) -> None:
-    """Kill whatever of ``runs`` still runs."""
-    for run in (runs["stdin"], *runs["pair"], *runs.get("vector", [])):
-        run.kill()
-
-
-@pytest.fixture(scope="module")
-def started(request, tiny_features, tmp_path_factory):
-    """The fresh-home runs (started at collection by conftest, or now) and the forked
-    vector env on the prepared ``tiny``, started now."""
-    tmp = tmp_path_factory.mktemp("safe_start")
-    runs = request.config.stash.get(FRESH_STARTS, None)
-    own = runs is None
-    if own:
-        runs = start_fresh_homes(tmp)
-    runs["vector"] = [_Run(tmp / "vector", ["-", tiny_features[0].root], tmp, threads=None,
-                           stdin_text=VECTOR)]
+    runs["vector"] = _Run(tmp / "vector", ["-", tiny_features[0].root], tmp, threads=None,
+                          stdin_text=VECTOR)
     yield runs
-    stop(runs) if own else runs.pop("vector")[0].kill()
+    for run in (runs["stdin"], *runs["pair"], runs["vector"]):
+        run.kill()
 
 
 def test_unguarded_script_piped_to_python_makes_a_preset_on_a_fresh_home(started):
@@ -155,7 +140,7 @@ def test_two_processes_making_the_same_preset_at_once_share_the_work(started):
 
 
 def test_async_vector_env_with_forked_workers_steps_like_a_sync_one(started):
-    out = _check(*started["vector"][0].finish(), "make_vec(vectorization_mode='async')")
+    out = _check(*started["vector"].finish(), "make_vec(vectorization_mode='async')")
     assert "same as in-process True" in out, out
 
 
