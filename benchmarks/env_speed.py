@@ -10,6 +10,7 @@ of the env's per-step cost. Goals: >= 1,000 steps/s for ``--window 300 --budget 
 no CIV) and >= 200 steps/s over the whole stream with CIV and pseudo-labels.
 
     python benchmarks/env_speed.py [--scenario large-shift] [--episodes 2] [--query-only]
+        [--observation v1]
 """
 
 from __future__ import annotations
@@ -47,6 +48,8 @@ def main() -> None:
     parser.add_argument("--budget", type=int, default=20)
     parser.add_argument("--query-only", action="store_true", help="no pseudo-labels, no CIV")
     parser.add_argument("--device", default="cpu", help="the env's device (cpu or cuda)")
+    parser.add_argument("--observation", default="v0", choices=["v0", "v1"],
+                        help="the observation's version (the -v0 or -v1 id)")
     parser.add_argument("--no-test-report", action="store_true",
                         help="report_test=False (as training runs: no test mAP at episode end)")
     args = parser.parse_args()
@@ -55,7 +58,7 @@ def main() -> None:
     env = gym.make(wsl_gym.ENV_IDS[0], scenario=args.scenario, window=args.window,
                    budget=args.budget, cross_validate=not args.query_only,
                    allow_pseudo_label=not args.query_only, report_test=not args.no_test_report,
-                   device=args.device)
+                   device=args.device, observation=args.observation)
     print(f"make: {time.perf_counter() - start:.1f} s")
     steps, seconds = run(env, "random", 0)
     print(f"warm-up episode: {steps} steps in {seconds:.1f} s ({steps / seconds:.0f} steps/s)")
