@@ -15,7 +15,9 @@ from baselines.agents import TrainConfig, load_agent, make_vec_env, stream_split
 from baselines.benchmark import run_benchmark
 from wsl_gym.cli import main
 
-TINY_ENV = ["--window", "20", "--budget", "3", "--no-civ"]  # CIV is tested elsewhere
+# CIV is tested elsewhere; the model sees observation v1, which loading, the benchmark and
+# evaluate must then give it
+MODEL_ENV = ["--window", "20", "--budget", "3", "--no-civ", "--observation", "v1"]
 HYPER = {"n_steps": 64, "batch_size": 32, "n_epochs": 2}
 
 
@@ -29,7 +31,7 @@ def model(root, tmp_path_factory):
     out = tmp_path_factory.mktemp("models") / "mppo"
     code = main(["train", "--algo", "maskable_ppo", "--scenario", str(root), "--timesteps",
                  "192", "--n-envs", "1", "--eval-every", "128", "--eval-episodes", "1",
-                 "--out", str(out), "--hyperparameters", json.dumps(HYPER), *TINY_ENV])
+                 "--out", str(out), "--hyperparameters", json.dumps(HYPER), *MODEL_ENV])
     assert code == 0
     return out.with_suffix(".zip")
 
@@ -40,7 +42,10 @@ def test_train_writes_a_loadable_model_and_its_run(model, root):
     assert record["env_steps"] >= 192
     assert record["train_range"] == [0, 40] and record["validation_range"] == [40, 60]
     assert record["evaluations"], "the periodic evaluation never ran"
-    env = gym.make(wsl_gym.ENV_IDS[0], scenario=root, window=20, budget=3)
+    assert record["observation_shape"] == [18]
+    with pytest.raises(ValueError, match="observation_space"):
+        load_agent(model, gym.make(wsl_gym.ENV_IDS[0], scenario=root, window=20, budget=3))
+    env = gym.make("wsl_gym/StreamLabeling-v1", scenario=root, window=20, budget=3)
     agent = load_agent(model, env)
     obs, info = env.reset(seed=0)
     agent.reset(env)
