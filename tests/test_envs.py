@@ -17,6 +17,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 import wsl_gym
 from wsl_gym.envs import Action, StreamLabelingEnv
+from wsl_gym.envs.stream_labeling import OBSERVATION_NAMES, V1_NAMES
 
 SETTINGS = {"budget": 5, "retrain_every": 10, "window": 30, "civ": FEW_TRIALS}
 
@@ -313,7 +314,7 @@ def test_observation_v1_extends_v0_with_coverage_entries_as_a_replay_gives(root)
     v0 = rollout(make(root, **settings), actions, seed=4)
     env = gym.make("wsl_gym/StreamLabeling-v1", scenario=root, **{**SETTINGS, **settings})
     base = env.unwrapped
-    assert env.observation_space.shape == (18,)
+    assert env.observation_space.shape == (len(OBSERVATION_NAMES) + len(V1_NAMES),) == (18,)
     obs, info = env.reset(seed=4)
     length, every, budget = len(base._frames), SETTINGS["retrain_every"], SETTINGS["budget"]
     counts, added, pending, last_gain = np.zeros(4), [], False, 0.0

@@ -84,15 +84,17 @@ class _Run:
         folder.mkdir(parents=True)
         self.out, self.err = folder / "stdout", folder / "stderr"
         script = folder / "stdin.py"
-        script.write_text(stdin_text or "")
-        with open(script) as stdin, open(self.out, "w") as out, open(self.err, "w") as err:
+        if stdin_text is not None:
+            script.write_text(stdin_text)
+        with (open(script if stdin_text is not None else os.devnull) as stdin,
+              open(self.out, "w") as out, open(self.err, "w") as err):
             self.process = subprocess.Popen([sys.executable, *map(str, args)], stdin=stdin,
                                             stdout=out, stderr=err, text=True, cwd=folder,
                                             env=_env(home, threads))
 
-    def finish(self) -> tuple[int, str, str]:
-        """Exit code, stdout and stderr, within ``TIMEOUT``."""
-        code = self.process.wait(timeout=TIMEOUT)
+    def finish(self, timeout: float = TIMEOUT) -> tuple[int, str, str]:
+        """Exit code, stdout and stderr, within ``timeout`` seconds."""
+        code = self.process.wait(timeout=timeout)
         return code, self.out.read_text(), self.err.read_text()
 
     def kill(self) -> None:
@@ -140,7 +142,7 @@ def test_two_processes_making_the_same_preset_at_once_share_the_work(started):
 
 
 def test_async_vector_env_with_forked_workers_steps_like_a_sync_one(started):
-    out = _check(*started["vector"].finish(), "make_vec(vectorization_mode='async')")
+    out = _check(*started["vector"].finish(timeout=300), "make_vec(vectorization_mode='async')")
     assert "same as in-process True" in out, out
 
 

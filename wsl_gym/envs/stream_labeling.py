@@ -126,14 +126,13 @@ OBSERVATION_NAMES = (
 V1_NAMES = ("top_class_labels", "top5_class_labels", "classes_covered", "novelty_added",
             "last_gain", "budget_pace", "to_retrain")
 """The entries ``observation="v1"`` adds after v0's (see :class:`StreamLabelingEnv`)."""
+_V0_LOW = [-2, -2, 0, 0, 0, 0, 0, 0, 0, 0, 0]
+_V0_HIGH = [2, 2, 1, 1, 2, 1, 1, 1, 1, 1, 1]
 OBSERVATIONS = {
-    "v0": (np.array([-2, -2, 0, 0, 0, 0, 0, 0, 0, 0, 0], dtype=np.float32),
-           np.array([2, 2, 1, 1, 2, 1, 1, 1, 1, 1, 1], dtype=np.float32)),
+    "v0": (np.array(_V0_LOW, np.float32), np.array(_V0_HIGH, np.float32)),
+    "v1": (np.array(_V0_LOW + [0, 0, 0, 0, -1, -1, 0], np.float32),
+           np.array(_V0_HIGH + [1] * len(V1_NAMES), np.float32)),
 }
-OBSERVATIONS["v1"] = tuple(np.concatenate([v0, np.array(extra, np.float32)])
-                           for v0, extra in zip(OBSERVATIONS["v0"],
-                                                ([0, 0, 0, 0, -1, -1, 0], [1] * 7),
-                                                strict=True))
 """``observation`` setting -> the observation's (low, high) bounds."""
 MAX_CONFIDENT = 10
 LABELS_SCALE = 10
@@ -332,6 +331,7 @@ class StreamLabelingEnv(gym.Env):
         # v1: labels added per class, the frames added (queried or pseudo-labeled), last gain
         self._class_labels = np.zeros(len(self.scenario.class_names), np.int64)
         self._added_frames: list[int] = []
+        self._added_norms: list[float] = []
         self._last_gain = 0.0
         self._last_action: int | None = None
         self._observe()
@@ -358,12 +358,7 @@ class StreamLabelingEnv(gym.Env):
         entropy = float(-(p * np.log(p)).sum() / np.log(5)) if len(p) else 0.0
         length = len(self._frames)
         x = self._image_features[i]
-        if len(self._queried_features):
-            sims = self._queried_features @ x / (self._queried_norms * np.linalg.norm(x)
-                                                 + 1e-12)
-            novelty = 1.0 - float(sims.max())
-        else:
-            novelty = 1.0
+        novelty = _novelty(self._queried_features, self._queried_norms, x)
         since = self._t - self._last_query if self._last_query >= 0 else self._t
         budget = self._episode.budget
         obs = [
@@ -379,12 +374,8 @@ class StreamLabelingEnv(gym.Env):
     def _coverage_entries(self, det: Detections, x: np.ndarray) -> list[float]:
         """v1's entries 11-17 of the current frame (detections ``det``, image feature ``x``)."""
         labels = self._class_labels[det.labels[:5]] / LABELS_SCALE
-        if self._added_frames:
-            added = self._image_features[self._added_frames]
-            sims = added @ x / (np.linalg.norm(added, axis=1) * np.linalg.norm(x) + 1e-12)
-            novelty = 1.0 - float(sims.max())
-        else:
-            novelty = 1.0
+        novelty = _novelty(self._image_features[self._added_frames],
+                           np.array(self._added_norms, np.float32), x)
         budget, length, every = self._episode.budget, len(self._frames), self.config.retrain_every
         pace = self._queries / budget - self._t / length if budget else 0.0
         next_retrain = min(length, (self._t // every + 1) * every)
@@ -473,6 +464,7 @@ class StreamLabelingEnv(gym.Env):
         """v1's record of frame ``i`` added with boxes of classes ``labels``."""
         self._class_labels += np.bincount(labels, minlength=len(self._class_labels))
         self._added_frames.append(i)
+        self._added_norms.append(np.linalg.norm(self._image_features[i]))
 
     def _wants_test_report(self) -> bool:
         return self._t == len(self._frames) and self.config.report_test
@@ -617,9 +609,17 @@ class StreamLabelingEnv(gym.Env):
             vars(self).update(episode)
 
 
+def _novelty(features: np.ndarray, norms: np.ndarray, x: np.ndarray) -> float:
+    """1 - the largest cosine similarity of ``x`` to the rows of ``features: (n, F)``
+    (``norms``: theirs); 1 when there are none."""
+    if not len(features):
+        return 1.0
+    return 1.0 - float((features @ x / (norms * np.linalg.norm(x) + 1e-12)).max())
+
+
 _EPISODE_KEYS = ("_episode", "_frames", "_t", "_map_val", "_queries", "_pseudo", "_negatives",
                  "_negatives_on_objects", "_negatives_near_objects", "_pseudo_boxes",
                  "_pseudo_boxes_correct", "_pseudo_objects", "_pending",
                  "_last_query", "_queried_features", "_queried_norms", "_last_action",
                  "_detections", "_obs", "_retrained", "_class_labels", "_added_frames",
-                 "_last_gain")
+                 "_added_norms", "_last_gain")
