@@ -14,12 +14,10 @@ from threadpoolctl import threadpool_limits
 
 from wsl_gym.detector import Falkon, GaussianKernel
 from wsl_gym.detector.falkon import (
-    BLOCK_ROWS,
     NotFittedError,
     accumulate_gram,
     conjugate_gradient,
     precondition,
-    rows_matmul,
     solve_from_gram,
 )
 
@@ -265,22 +263,3 @@ def test_predict_errors():
         f.predict(with_nan)
     with pytest.raises(ValueError, match=r"warm_start must have shape \(10, 1\)"):
         Falkon(3.0).fit(X0, Y0, centers=f.centers_, warm_start=np.zeros(3))
-
-
-def test_rows_matmul_rows_do_not_depend_on_batching_or_threads():
-    """Each row of ``rows_matmul`` has the same bits alone, in any batch (a short tail
-    included) and on 1 or 2 torch threads: what makes a frame predicted alone equal to the
-    same frame predicted with others, in a 1-thread worker or a 2-thread process."""
-    rng = np.random.default_rng(0)
-    A = rng.normal(size=(BLOCK_ROWS + 200, 1000)).astype(np.float32)
-    B = rng.normal(size=(1000, 12)).astype(np.float32)
-    reference = rows_matmul(A, B)
-    np.testing.assert_allclose(reference, A.astype(np.float64) @ B, rtol=0, atol=1e-3)
-    for threads in (1, 2):
-        torch.set_num_threads(threads)
-        try:
-            for lo, hi in ((0, 1), (5, 300), (0, 377), (100, 1500), (0, len(A)), (150, len(A))):
-                np.testing.assert_array_equal(rows_matmul(A[lo:hi], B), reference[lo:hi])
-        finally:
-            torch.set_num_threads(1)
-    assert rows_matmul(A[:0], B).shape == (0, 12)

@@ -1,20 +1,63 @@
-"""numpy's BLAS on one thread: the package's large products run in torch, whose thread
-count (``torch.set_num_threads``) is the one knob.
+"""Threads of the package: numpy's BLAS on one thread, and compiled loops split over
+torch's thread count (``torch.set_num_threads``), the one knob.
 
 With both numpy's OpenBLAS and torch's OpenMP on 2 threads, each pool's threads spin after
 its calls while the other's run: on this 2-core machine adding one queried frame and
 retraining took 105 ms, against 20 ms with OpenBLAS on one thread (and its small per-frame
-products run faster alone, 0.14 ms). Called once when ``wsl_gym`` is imported; a user who
-wants numpy's BLAS threads back can raise them with ``threadpoolctl`` afterwards.
+products run faster alone, 0.14 ms). :func:`single_threaded_numpy_blas` is called once when
+``wsl_gym`` is imported; a user who wants numpy's BLAS threads back can raise them with
+``threadpoolctl`` afterwards.
+
+The compiled loops (numba, ``nogil``) of the large per-row work (class scores, box
+refinement, NMS of many frames) run over contiguous ranges in plain threads started for
+the call (:func:`over_ranges`): no pool outlives it, so nothing is lost at a fork, and
+each row's result does not depend on the range it fell in.
 """
 
 from __future__ import annotations
 
+import threading
+from collections.abc import Callable
+from typing import TypeVar
+
+import numpy as np
+import torch
 from threadpoolctl import ThreadpoolController
 
-__all__ = ["single_threaded_numpy_blas"]
+__all__ = ["over_ranges", "single_threaded_numpy_blas"]
+
+T = TypeVar("T")
 
 
 def single_threaded_numpy_blas() -> None:
     """Limit the OpenBLAS that numpy (and scipy) loaded to one thread."""
     ThreadpoolController().select(internal_api="openblas").limit(limits=1)
+
+
+def over_ranges(fn: Callable[[int, int], T], n: int, min_rows: int) -> list[T]:
+    """``[fn(lo, hi), ...]`` over contiguous ranges covering ``0..n`` in order: one range
+    per torch thread, each at least ``min_rows`` long (one range, in the calling thread,
+    when ``n < 2 * min_rows``). The first range runs in the calling thread; an exception
+    in any range is raised after all have finished."""
+    parts = max(1, min(torch.get_num_threads(), n // max(min_rows, 1)))
+    if parts == 1:
+        return [fn(0, n)]
+    bounds = np.linspace(0, n, parts + 1).astype(np.int64).tolist()
+    results: list = [None] * parts
+    errors: list[BaseException] = []
+
+    def run(k: int) -> None:
+        try:
+            results[k] = fn(bounds[k], bounds[k + 1])
+        except BaseException as error:  # noqa: BLE001 - raised again in the caller
+            errors.append(error)
+
+    workers = [threading.Thread(target=run, args=(k,)) for k in range(1, parts)]
+    for w in workers:
+        w.start()
+    run(0)
+    for w in workers:
+        w.join()
+    if errors:
+        raise errors[0]
+    return results

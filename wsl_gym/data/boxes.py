@@ -11,6 +11,8 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike
 
+from wsl_gym._threads import over_ranges
+
 
 def as_boxes(boxes: ArrayLike, name: str = "boxes") -> np.ndarray:
     """Return `boxes` as a (N, 4) float64 array; raise ValueError naming `name` otherwise."""
@@ -107,6 +109,10 @@ def batched_nms(
     return keep[0, :count[0]]
 
 
+THREADED_IMAGES = 32
+"""Images per thread at least in :func:`nms_per_image` (fewer run in the calling thread)."""
+
+
 def nms_per_image(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray,
                   counts: np.ndarray, iou_threshold: float, max_output: int
                   ) -> tuple[np.ndarray, np.ndarray]:
@@ -118,14 +124,21 @@ def nms_per_image(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray,
     (image ``f``'s kept indices in its first ``n_kept[f]`` entries, -1 after) and
     ``n_kept: (F,)``. Inputs are trusted (the detector's own arrays): no validation.
     """
-    return _nms_per_image(np.ascontiguousarray(boxes, dtype=np.float64),
-                          np.ascontiguousarray(scores, dtype=np.float64),
-                          np.ascontiguousarray(labels, dtype=np.int64),
-                          np.asarray(counts, dtype=np.int64), float(iou_threshold),
-                          max(int(max_output), 0))
+    b = np.ascontiguousarray(boxes, dtype=np.float64)
+    s = np.ascontiguousarray(scores, dtype=np.float64)
+    lab = np.ascontiguousarray(labels, dtype=np.int64)
+    counts = np.asarray(counts, dtype=np.int64)
+    limit = max(int(max_output), 0)
+    parts = over_ranges(lambda lo, hi: _nms_per_image(b[lo:hi], s[lo:hi], lab[lo:hi],
+                                                      counts[lo:hi], float(iou_threshold),
+                                                      limit), len(b), THREADED_IMAGES)
+    if len(parts) == 1:
+        return parts[0]
+    return (np.concatenate([keep for keep, _ in parts]),
+            np.concatenate([n_kept for _, n_kept in parts]))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _nms_per_image(b: np.ndarray, s: np.ndarray, lab: np.ndarray, counts: np.ndarray,
                    iou_threshold: float, limit: int
                    ) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
@@ -138,7 +151,7 @@ def _nms_per_image(b: np.ndarray, s: np.ndarray, lab: np.ndarray, counts: np.nda
     return keep, n_kept
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _greedy_batched_nms(b: np.ndarray, lab: np.ndarray, order: np.ndarray,
                         iou_threshold: float, limit: int,
                         keep: np.ndarray) -> int:  # pragma: no cover

@@ -28,7 +28,8 @@ from wsl_gym._device import checked_device
 from wsl_gym._io import atomic_npy, file_lock
 from wsl_gym.data.boxes import as_boxes, box_iou
 from wsl_gym.data.scenario import Frame, frame_annotations
-from wsl_gym.detector.falkon import GaussianKernel, rows_matmul, whiten
+from wsl_gym.detector.falkon import GaussianKernel, whiten
+from wsl_gym.detector.rows import rows_matmul
 from wsl_gym.metrics.voc import StackedBoxes, stack_records
 
 __all__ = ["Detections", "FeatureBasis", "FrameBank", "FrameExamples", "ground_truth_examples"]

@@ -72,7 +72,6 @@ __all__ = [
     "conjugate_gradient",
     "falkon_solve",
     "precondition",
-    "rows_matmul",
     "solve_from_gram",
     "whiten",
 ]
@@ -303,53 +302,6 @@ def solve_from_gram(
     alpha, _ = falkon_solve(G.__matmul__, R.reshape(R.shape[0], -1), n, penalty, T, A,
                             maxiter, tol, alpha0)
     return alpha.reshape(R.shape)
-
-
-SMALL_ROWS = 1024
-"""Products with fewer rows than this run on one torch thread: with two threads MKL splits
-a short product's sums (the last bits of up to ~380-row products change with the thread
-count), while a taller one is split by rows, each row summed alone. So a row's result is
-the same bits whatever the thread count and whichever rows share its product (a frame
-predicted alone or in a batch, in a one-thread worker or a two-thread process; tested)."""
-
-MIN_GEMM_ROWS = 16
-"""Shorter products are padded with zero rows to this many: MKL sums a product of very few
-rows in another order (gemv for one row on Intel; up to 3 rows, or up to 11 on two threads,
-on an AVX2 AMD EPYC), so a row alone would differ in its last bits from the same row in a
-batch."""
-
-BLOCK_ROWS = 6000
-"""Rows per torch product in :func:`rows_matmul` (24 MB of kernel rows: blocks that stay in
-cache scored the 200 val frames in 17-20 ms against 28 ms for one product, on 2 threads)."""
-
-
-def rows_matmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """``A @ B`` for ``A: (n, d)`` and a small ``B: (d, k)`` of the same dtype, in blocks of
-    :data:`BLOCK_ROWS` (a short tail joins the block before it); each row of the result has
-    the same bits however ``A`` is batched (see :data:`SMALL_ROWS`)."""
-    B_t = torch.from_numpy(B)
-    bounds = list(range(0, len(A), BLOCK_ROWS)) + [len(A)]
-    if len(bounds) > 2 and bounds[-1] - bounds[-2] < SMALL_ROWS:
-        del bounds[-2]
-    if len(bounds) <= 2:
-        return _rows_product(A, B_t)
-    return np.concatenate([_rows_product(A[lo:hi], B_t)
-                           for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)])
-
-
-def _rows_product(A: np.ndarray, B_t: torch.Tensor) -> np.ndarray:
-    if len(A) >= SMALL_ROWS:
-        return (torch.from_numpy(A) @ B_t).numpy()
-    if len(A) < MIN_GEMM_ROWS:
-        padded = np.zeros((MIN_GEMM_ROWS, A.shape[1]), A.dtype)
-        padded[:len(A)] = A
-        return _rows_product(padded, B_t)[:len(A)]
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        return (torch.from_numpy(A) @ B_t).numpy()
-    finally:
-        torch.set_num_threads(threads)
 
 
 def whiten(K_nM: torch.Tensor, T: torch.Tensor) -> torch.Tensor:

@@ -61,16 +61,16 @@ from wsl_gym.detector.falkon import (
     GaussianKernel,
     NotFittedError,
     _precondition,
-    rows_matmul,
 )
 from wsl_gym.detector.minibootstrap import MinibootstrapConfig
 from wsl_gym.detector.refine import BoxRefiner
+from wsl_gym.detector.rows import rows_matmul
 from wsl_gym.metrics.voc import DetectionMetrics, StackedBoxes, evaluate_stacked
 
 __all__ = ["DETECTION_THRESHOLD", "MODEL_VERSION", "DetectorConfig", "OnlineDetector",
            "predict_stacked_together"]
 
-MODEL_VERSION = 2
+MODEL_VERSION = 3
 """Bumped whenever a change to this module changes the fitted model, so caches of pickled
 seed detectors (:mod:`wsl_gym.envs.assets`) are rebuilt."""
 

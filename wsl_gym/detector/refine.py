@@ -63,6 +63,7 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike
 
+from wsl_gym._threads import over_ranges
 from wsl_gym.data.boxes import (
     as_boxes,
     box_xyxy_valid,
@@ -74,6 +75,9 @@ from wsl_gym.data.boxes import (
 from wsl_gym.detector.falkon import NotFittedError
 
 __all__ = ["STD_FLOOR", "BoxRefiner", "NotFittedError"]
+
+THREADED_BOXES = 4096
+"""Boxes per thread at least in :meth:`BoxRefiner.apply` (fewer run in the calling thread)."""
 
 STD_FLOOR = 1e-6
 """Smallest standard deviation a target dimension is divided by when whitening."""
@@ -343,11 +347,13 @@ class BoxRefiner:
         else:
             W, b = np.ascontiguousarray(self.coef_.transpose(0, 2, 1)), self.intercept_
             X = X.astype(np.float64, copy=False)
-        rows = np.arange(len(boxes)) if rows is None else rows
-        return _refined_boxes(X, np.asarray(rows, dtype=np.int64),
-                              np.asarray(labels, dtype=np.int64), boxes, W,
-                              b.astype(np.float64), self.target_std_, self.target_mean_,
-                              self.has_model_)
+        rows = np.asarray(np.arange(len(boxes)) if rows is None else rows, dtype=np.int64)
+        labels = np.asarray(labels, dtype=np.int64)
+        b = b.astype(np.float64)
+        parts = over_ranges(lambda lo, hi: _refined_boxes(
+            X, rows[lo:hi], labels[lo:hi], boxes[lo:hi], W, b, self.target_std_,
+            self.target_mean_, self.has_model_), len(boxes), THREADED_BOXES)
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
     def __setstate__(self, state: dict) -> None:
         vars(self).update(state)
@@ -371,7 +377,7 @@ class BoxRefiner:
         return new
 
 
-@numba.njit(cache=True, fastmath={"reassoc", "contract"})
+@numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
 def _refined_boxes(X: np.ndarray, rows: np.ndarray, labels: np.ndarray, boxes: np.ndarray,
                    W: np.ndarray, b: np.ndarray, std: np.ndarray, mean: np.ndarray,
                    has_model: np.ndarray) -> np.ndarray:  # pragma: no cover

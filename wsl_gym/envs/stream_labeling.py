@@ -387,7 +387,7 @@ class StreamLabelingEnv(gym.Env):
     def _frame_detections(self, t: int) -> Detections:
         """The current model's detections of the episode's frame ``t``. The model changes
         only at a retrain, so the frames up to the next possible one are predicted in one
-        batch (the same bits as one by one: :func:`~wsl_gym.detector.falkon.rows_matmul`)."""
+        batch (the same bits as one by one: :func:`~wsl_gym.detector.rows.rows_matmul`)."""
         known = self._model_detections if self._retrained else self._seed_detections
         i = int(self._frames[t])
         if i not in known:

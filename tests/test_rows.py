@@ -1,0 +1,66 @@
+"""rows_matmul: the product behind every class score, the same bits however it is batched."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from wsl_gym.detector.rows import THREADED_ROWS, rows_matmul
+
+
+@pytest.fixture(scope="module")
+def rows():
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(2 * THREADED_ROWS + 201, 1000)).astype(np.float32)
+    B = rng.normal(size=(1000, 12)).astype(np.float32)
+    return A, B
+
+
+def test_rows_matmul_is_the_product(rows):
+    A, B = rows
+    exact = A.astype(np.float64) @ B.astype(np.float64)
+    np.testing.assert_allclose(rows_matmul(A, B), exact, rtol=0, atol=2e-4)
+    A64 = A[:50].astype(np.float64)
+    np.testing.assert_allclose(rows_matmul(A64, B), exact[:50], rtol=1e-12, atol=1e-10)
+    assert rows_matmul(A64, B).dtype == np.float64 and rows_matmul(A, B).dtype == np.float32
+
+
+def test_rows_matmul_rows_do_not_depend_on_batching_or_threads(rows):
+    """Each row has the same bits alone, in any batch (odd and even starts and lengths, one
+    thread's range or several) and on 1 or 2 torch threads: what makes a frame predicted
+    alone equal to the same frame predicted with others, in a 1-thread worker or a 2-thread
+    process."""
+    A, B = rows
+    reference = rows_matmul(A, B)
+    before = torch.get_num_threads()
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            for lo, hi in ((0, 1), (5, 300), (0, 377), (100, 1500), (3, THREADED_ROWS + 3),
+                           (0, len(A)), (150, len(A))):
+                np.testing.assert_array_equal(rows_matmul(A[lo:hi], B), reference[lo:hi])
+    finally:
+        torch.set_num_threads(before)
+    assert rows_matmul(A[:0], B).shape == (0, 12)
+
+
+def test_rows_matmul_columns_do_not_depend_on_their_neighbours(rows):
+    """Column blocks of one product with several models' coefficients side by side (a
+    vector env's members) equal each model's own product, also for widths that are not a
+    multiple of the compiled loop's four columns."""
+    A, B = rows
+    rng = np.random.default_rng(1)
+    other = rng.normal(size=(1000, 5)).astype(np.float32)
+    both = rows_matmul(A[:999], np.concatenate([B, other, B[:, :3]], axis=1))
+    np.testing.assert_array_equal(both[:, :12], rows_matmul(A[:999], B))
+    np.testing.assert_array_equal(both[:, 12:17], rows_matmul(A[:999], other))
+    np.testing.assert_array_equal(both[:, 17:], rows_matmul(A[:999], B[:, :3]))
+
+
+def test_rows_matmul_refuses_what_it_cannot_multiply(rows):
+    A, B = rows
+    with pytest.raises(ValueError, match=r"A: \(n, d\) and B: \(d, k\).*\(10, 1000\).*\(999, 12\)"):
+        rows_matmul(A[:10], B[:999])
+    with pytest.raises(TypeError, match="float32 or float64 rows.*int64"):
+        rows_matmul(np.ones((3, 1000), dtype=np.int64), B)

@@ -1,0 +1,82 @@
+"""``A @ B`` for many kernel rows ``A: (n, M)`` and a few columns ``B: (M, k)``, row by row.
+
+Every class score of the detector is such a product (``k`` = the classes, or the classes of
+several models side by side). Two needs shape it:
+
+- **The same bits however rows are batched.** A frame predicted alone, in a batch ahead
+  of the next retrain, in a vector env's product with other models' coefficients, in a
+  one-thread worker or a two-thread process, must score the same. Here each output
+  ``(i, c)`` is one dot product of row ``i`` and column ``c`` summed in an order fixed by the
+  compiled loop, whatever the other rows and columns, so this holds by construction
+  (tested). MKL's ``sgemm`` does not promise it: it sums very short products and products
+  split over threads in other orders (the earlier path padded and pinned threads around it).
+- **Speed at the memory limit.** With ``k`` = 12, MKL reached 32 GFLOP/s on a 2-core AVX2
+  AMD EPYC (60,000 x 1,000 rows: 45-59 ms), far from what reading the rows allows; the
+  compiled loop below, two rows by four columns per pass, takes 24 ms on two threads
+  (``benchmarks/detector_speed.py`` times it against torch's product in the same run).
+
+Large products are split into contiguous row ranges, one per torch thread
+(:func:`wsl_gym._threads.over_ranges`).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from wsl_gym._threads import over_ranges
+
+__all__ = ["rows_matmul"]
+
+COLUMNS = 4
+"""Columns per pass of the compiled loop (``B`` is padded with zero columns to a multiple)."""
+
+THREADED_ROWS = 2048
+"""Rows per thread at least: shorter products run in the calling thread (a thread's start
+costs more than it saves)."""
+
+
+def rows_matmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``A @ B: (n, k)`` for ``A: (n, d)`` and a small ``B: (d, k)``, in ``A``'s dtype
+    (``float32`` or ``float64``); each row has the same bits however ``A`` is batched and
+    whatever the thread count."""
+    A = np.ascontiguousarray(A)
+    if A.dtype not in (np.float32, np.float64):
+        raise TypeError(f"rows_matmul takes float32 or float64 rows (found {A.dtype})")
+    if A.ndim != 2 or B.ndim != 2 or A.shape[1] != B.shape[0]:
+        raise ValueError(f"rows_matmul needs A: (n, d) and B: (d, k) (found {A.shape} and "
+                         f"{B.shape})")
+    n, k = len(A), B.shape[1]
+    padded = -(-k // COLUMNS) * COLUMNS
+    B_t = np.zeros((padded, B.shape[0]), dtype=A.dtype)
+    B_t[:k] = B.T
+    out = np.empty((n, padded), dtype=A.dtype)
+    over_ranges(lambda lo, hi: _rows_product(A, B_t, out, lo, hi), n, THREADED_ROWS)
+    return out if padded == k else np.ascontiguousarray(out[:, :k])
+
+
+@numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+def _rows_product(A: np.ndarray, B_t: np.ndarray, out: np.ndarray, lo: int, hi: int
+                  ) -> None:  # pragma: no cover
+    """``out[lo:hi] = A[lo:hi] @ B_t.T``, two rows (the last one paired with itself) by
+    four columns per pass over the rows; each row's sums run the same instructions
+    whichever row it is paired with."""
+    d = A.shape[1]
+    zero = np.zeros(1, dtype=A.dtype)[0]
+    for i in range(lo, hi, 2):
+        i2 = i + 1 if i + 1 < hi else i
+        for c in range(0, B_t.shape[0], 4):
+            s00 = s01 = s02 = s03 = s10 = s11 = s12 = s13 = zero
+            for j in range(d):
+                a, e = A[i, j], A[i2, j]
+                b0, b1, b2, b3 = B_t[c, j], B_t[c + 1, j], B_t[c + 2, j], B_t[c + 3, j]
+                s00 += a * b0
+                s01 += a * b1
+                s02 += a * b2
+                s03 += a * b3
+                s10 += e * b0
+                s11 += e * b1
+                s12 += e * b2
+                s13 += e * b3
+            out[i, c], out[i, c + 1], out[i, c + 2], out[i, c + 3] = s00, s01, s02, s03
+            out[i2, c], out[i2, c + 1], out[i2, c + 2], out[i2, c + 3] = s10, s11, s12, s13
