@@ -27,6 +27,7 @@ from threadpoolctl import ThreadpoolController
 __all__ = ["over_ranges", "single_threaded_numpy_blas"]
 
 T = TypeVar("T")
+_ranges = threading.local()
 
 
 def single_threaded_numpy_blas() -> None:
@@ -37,20 +38,23 @@ def single_threaded_numpy_blas() -> None:
 def over_ranges(fn: Callable[[int, int], T], n: int, min_rows: int) -> list[T]:
     """``[fn(lo, hi), ...]`` over contiguous ranges covering ``0..n`` in order: one range
     per torch thread, each at least ``min_rows`` long (one range, in the calling thread,
-    when ``n < 2 * min_rows``). The first range runs in the calling thread; an exception
-    in any range is raised after all have finished."""
+    when ``n < 2 * min_rows``, or when called from within a range). The first range runs
+    in the calling thread; an exception in any range is raised after all have finished."""
     parts = max(1, min(torch.get_num_threads(), n // max(min_rows, 1)))
-    if parts == 1:
+    if parts == 1 or getattr(_ranges, "inside", False):
         return [fn(0, n)]
     bounds = np.linspace(0, n, parts + 1).astype(np.int64).tolist()
     results: list = [None] * parts
     errors: list[BaseException] = []
 
     def run(k: int) -> None:
+        _ranges.inside = True  # ranges within a range run inline: no more threads
         try:
             results[k] = fn(bounds[k], bounds[k + 1])
         except BaseException as error:  # noqa: BLE001 - raised again in the caller
             errors.append(error)
+        finally:
+            _ranges.inside = False
 
     workers = [threading.Thread(target=run, args=(k,)) for k in range(1, parts)]
     for w in workers:

@@ -54,6 +54,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from wsl_gym._threads import over_ranges
 from wsl_gym.data.boxes import clip_boxes, nms_per_image
 from wsl_gym.detector.bank import Detections, FeatureBasis, FrameBank, FrameExamples
 from wsl_gym.detector.falkon import (
@@ -437,10 +438,8 @@ class OnlineDetector:
                       max_detections: int | None = None) -> tuple[Detections, np.ndarray]:
         """The detections of ``frames`` concatenated, and where each frame's start
         (``offsets: (F + 1,)``)."""
-        self._check_bank(bank)
         frames = np.asarray(frames, dtype=np.int64).reshape(-1)
-        return self._detect_frames(bank, frames, bank.scores_block(frames, self._beta32),
-                                   max_detections)
+        return _detect_together([self], bank, frames, max_detections)[0]
 
     def _detect_frames(self, bank: FrameBank, frames: np.ndarray, S: np.ndarray,
                        max_detections: int | None = None) -> tuple[Detections, np.ndarray]:
@@ -488,16 +487,44 @@ def predict_stacked_together(detectors: Sequence[OnlineDetector], bank: FrameBan
     """:meth:`OnlineDetector.predict_stacked` of several detectors of one seed on one bank,
     their kernel-row products done as one (the rows are read once for all; each column
     block has the same bits as its own product), the rest detector by detector."""
-    if not detectors:
-        return []
+    found = _detect_together(detectors, bank, np.arange(len(bank)))
+    return [StackedBoxes.from_arrays(flat.boxes, flat.labels, flat.scores, np.diff(offsets))
+            for flat, offsets in found]
+
+
+THREADED_FRAMES = 16
+"""Frames per thread at least when detecting many (fewer run in the calling thread)."""
+
+
+def _detect_together(detectors: Sequence[OnlineDetector], bank: FrameBank,
+                     frames: np.ndarray, max_detections: int | None = None
+                     ) -> list[tuple[Detections, np.ndarray]]:
+    """Per detector (all of one seed), the detections of ``frames`` concatenated and where
+    each frame's start (``offsets: (F + 1,)``). The frames are split in contiguous ranges
+    over torch's threads (:func:`~wsl_gym._threads.over_ranges`); in each, the kernel rows
+    are multiplied once by all detectors' coefficients side by side, then each detector's
+    candidates are refined and NMS-ed (every frame's result the same bits whatever range
+    it fell in)."""
     for d in detectors:
         d._check_bank(bank)
-    frames = np.arange(len(bank))
-    S = bank.scores_block(frames, np.concatenate([d._beta32 for d in detectors], axis=1))
-    k = S.shape[2] // len(detectors)
+    if not detectors:
+        return []
+    k = detectors[0].n_classes
+    beta = np.concatenate([d._beta32 for d in detectors], axis=1)
+
+    def detect_range(lo: int, hi: int) -> list[tuple[Detections, np.ndarray]]:
+        S = bank.scores_block(frames[lo:hi], beta)
+        return [d._detect_frames(bank, frames[lo:hi], S[:, :, j * k:(j + 1) * k],
+                                 max_detections) for j, d in enumerate(detectors)]
+
+    parts = over_ranges(detect_range, len(frames), THREADED_FRAMES)
+    if len(parts) == 1:
+        return parts[0]
     out = []
-    for j, d in enumerate(detectors):
-        flat, offsets = d._detect_frames(bank, frames, S[:, :, j * k:(j + 1) * k])
-        out.append(StackedBoxes.from_arrays(flat.boxes, flat.labels, flat.scores,
-                                            np.diff(offsets)))
+    for j in range(len(detectors)):
+        found = [part[j] for part in parts]
+        flat = Detections(*(np.concatenate([getattr(f, name) for f, _ in found])
+                            for name in ("boxes", "scores", "labels", "rois")))
+        counts = np.concatenate([np.diff(offsets) for _, offsets in found])
+        out.append((flat, np.concatenate([[0], np.cumsum(counts)])))
     return out
