@@ -10,7 +10,9 @@ Figures and goals (issue 4), each with the ratio to a reference timed in the sam
 - ``predict`` of one frame from its cached kernel rows (goal <= 1 ms); reference: the same
   prediction with its kernel rows computed on the spot;
 - validation mAP over the val split (~200 frames, goal <= 25 ms); reference: the same loop
-  with kernel rows computed on the spot.
+  with kernel rows computed on the spot;
+- the class scores of the val split alone (:func:`~wsl_gym.detector.rows.rows_matmul`);
+  reference: torch's product of the same arrays (MKL's sgemm).
 
 The banks' kernel rows are computed once before the timed loops (the env does this once
 per scenario); that one-off cost is printed too.
@@ -31,6 +33,7 @@ from wsl_gym.data import load_scenario
 from wsl_gym.detector import Falkon
 from wsl_gym.detector.bank import FrameBank
 from wsl_gym.detector.protocol import seed_detector
+from wsl_gym.detector.rows import rows_matmul
 from wsl_gym.features.cache import load_features
 from wsl_gym.metrics import evaluate_detections
 
@@ -125,6 +128,14 @@ def main() -> None:
     print(f"val mAP of {len(val)} frames: {t_val * 1e3:.0f} ms (goal 25 ms), mAP "
           f"{metrics.map:.3f}; with kernel rows on the spot {t_val_spot * 1e3:.0f} ms "
           f"(ratio {t_val / t_val_spot:.3f})")
+
+    rows = val.kernel_block(np.arange(len(val)))
+    rows = rows.reshape(-1, rows.shape[2])
+    t_rows, _ = timed(lambda: rows_matmul(rows, det._beta32), repeat=5)
+    t_torch, _ = timed(lambda: torch.from_numpy(rows) @ torch.from_numpy(det._beta32), repeat=5)
+    print(f"class scores of the val split ({len(rows)} kernel rows x {det.n_classes}): "
+          f"{t_rows * 1e3:.1f} ms; torch's product {t_torch * 1e3:.1f} ms "
+          f"(ratio {t_rows / t_torch:.2f})")
 
 
 if __name__ == "__main__":

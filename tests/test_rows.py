@@ -48,7 +48,7 @@ def test_rows_matmul_rows_do_not_depend_on_batching_or_threads(rows):
 def test_rows_matmul_columns_do_not_depend_on_their_neighbours(rows):
     """Column blocks of one product with several models' coefficients side by side (a
     vector env's members) equal each model's own product, also for widths that are not a
-    multiple of the compiled loop's four columns."""
+    multiple of the compiled loop's three columns."""
     A, B = rows
     rng = np.random.default_rng(1)
     other = rng.normal(size=(1000, 5)).astype(np.float32)

@@ -12,7 +12,7 @@ several models side by side). Two needs shape it:
   split over threads in other orders (the earlier path padded and pinned threads around it).
 - **Speed at the memory limit.** With ``k`` = 12, MKL reached 32 GFLOP/s on a 2-core AVX2
   AMD EPYC (60,000 x 1,000 rows: 45-59 ms), far from what reading the rows allows; the
-  compiled loop below, two rows by four columns per pass, takes 24 ms on two threads
+  compiled loop below, four rows by three columns per pass, takes 16-21 ms on two threads
   (``benchmarks/detector_speed.py`` times it against torch's product in the same run).
 
 Large products are split into contiguous row ranges, one per torch thread
@@ -28,7 +28,7 @@ from wsl_gym._threads import over_ranges
 
 __all__ = ["rows_matmul"]
 
-COLUMNS = 4
+COLUMNS = 3
 """Columns per pass of the compiled loop (``B`` is padded with zero columns to a multiple)."""
 
 THREADED_ROWS = 2048
@@ -58,25 +58,34 @@ def rows_matmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 @numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
 def _rows_product(A: np.ndarray, B_t: np.ndarray, out: np.ndarray, lo: int, hi: int
                   ) -> None:  # pragma: no cover
-    """``out[lo:hi] = A[lo:hi] @ B_t.T``, two rows (the last one paired with itself) by
-    four columns per pass over the rows; each row's sums run the same instructions
-    whichever row it is paired with."""
+    """``out[lo:hi] = A[lo:hi] @ B_t.T``, four rows (the last ones repeated to fill the
+    four) by three columns per pass over the rows; each row's sums run the same
+    instructions whichever rows it is grouped with."""
     d = A.shape[1]
     zero = np.zeros(1, dtype=A.dtype)[0]
-    for i in range(lo, hi, 2):
-        i2 = i + 1 if i + 1 < hi else i
-        for c in range(0, B_t.shape[0], 4):
-            s00 = s01 = s02 = s03 = s10 = s11 = s12 = s13 = zero
+    for i in range(lo, hi, 4):
+        i1, i2, i3 = min(i + 1, hi - 1), min(i + 2, hi - 1), min(i + 3, hi - 1)
+        for c in range(0, B_t.shape[0], 3):
+            s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = s30 = s31 = s32 = zero
             for j in range(d):
-                a, e = A[i, j], A[i2, j]
-                b0, b1, b2, b3 = B_t[c, j], B_t[c + 1, j], B_t[c + 2, j], B_t[c + 3, j]
+                b0, b1, b2 = B_t[c, j], B_t[c + 1, j], B_t[c + 2, j]
+                a = A[i, j]
                 s00 += a * b0
                 s01 += a * b1
                 s02 += a * b2
-                s03 += a * b3
-                s10 += e * b0
-                s11 += e * b1
-                s12 += e * b2
-                s13 += e * b3
-            out[i, c], out[i, c + 1], out[i, c + 2], out[i, c + 3] = s00, s01, s02, s03
-            out[i2, c], out[i2, c + 1], out[i2, c + 2], out[i2, c + 3] = s10, s11, s12, s13
+                a = A[i1, j]
+                s10 += a * b0
+                s11 += a * b1
+                s12 += a * b2
+                a = A[i2, j]
+                s20 += a * b0
+                s21 += a * b1
+                s22 += a * b2
+                a = A[i3, j]
+                s30 += a * b0
+                s31 += a * b1
+                s32 += a * b2
+            out[i, c], out[i, c + 1], out[i, c + 2] = s00, s01, s02
+            out[i1, c], out[i1, c + 1], out[i1, c + 2] = s10, s11, s12
+            out[i2, c], out[i2, c + 1], out[i2, c + 2] = s20, s21, s22
+            out[i3, c], out[i3, c + 1], out[i3, c + 2] = s30, s31, s32
