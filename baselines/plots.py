@@ -1,4 +1,5 @@
-"""The benchmark's figures: test mAP vs budget with std bands over trials (Fig. 3 in kind)."""
+"""The benchmark's figures: test mAP vs budget with std bands over trials (Fig. 3 in kind),
+and trained agents' learning curves."""
 
 from __future__ import annotations
 
@@ -11,10 +12,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from baselines.evaluation import agent_group  # noqa: E402
+from baselines.evaluation import SEED_SUFFIX, agent_group, run_record  # noqa: E402
 from wsl_gym._io import atomic_write_bytes  # noqa: E402
 
-__all__ = ["plot_al", "plot_al_ss"]
+__all__ = ["plot_al", "plot_al_ss", "plot_learning_curves"]
 
 COLOURS = {  # pool-based in blues, stream-based in reds / oranges, as in the paper
     "uniform-random": "#1f4e9c", "k-means": "#5fa2dd",
@@ -40,6 +41,13 @@ def _mean(rows: list[dict], scenario: str, policy: str) -> float | None:
     values = [r["map_test"] * 100 for r in rows
               if r["scenario"] == scenario and r["policy"] == policy]
     return float(np.mean(values)) if values else None
+
+
+def _save(fig, path: str | Path) -> None:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _plot(rows: list[dict], scenario: str, path: str | Path, suffix: str, title: str,
@@ -78,10 +86,7 @@ def _plot(rows: list[dict], scenario: str, path: str | Path, suffix: str, title:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    _save(fig, path)
 
 
 def plot_al(rows: list[dict], scenario: str, path: str | Path) -> None:
@@ -94,3 +99,35 @@ def plot_al_ss(rows: list[dict], scenario: str, path: str | Path) -> None:
     """The AL + SS positives-only combinations, test mAP vs budget, std bands; each AL
     policy alone (dotted) and SS positives-only alone for reference."""
     _plot(rows, scenario, path, "+ss-positives", "AL + SS positives-only")
+
+
+def plot_learning_curves(models: list[str | Path], path: str | Path) -> dict[str, int]:
+    """Validation return against env steps of trained models (their run records'
+    ``evaluations``, :func:`baselines.agents.train`): models named ``NAME_s<seed>`` are seeds
+    of one agent, drawn as their mean with a band from the lowest to the highest seed at
+    the evaluations all of them reached. Returns each agent's seed count."""
+    agents: dict[str, list[dict]] = {}
+    for model in models:
+        record = run_record(model)
+        if not record.get("evaluations"):
+            raise ValueError(f"{Path(model).with_suffix('.json')} is missing or holds no "
+                             f"evaluations: not a run record of `wsl-gym train`")
+        agents.setdefault(SEED_SUFFIX.sub("", Path(model).stem), []).append(record)
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    for k, (name, records) in enumerate(sorted(agents.items())):
+        curves = [{e["timesteps"]: e["mean_return"] for e in r["evaluations"]}
+                  for r in records]
+        steps = sorted(set.intersection(*(set(c) for c in curves)))
+        values = np.array([[c[t] for t in steps] for c in curves])
+        colour = f"C{k % 10}"
+        ax.plot(steps, values.mean(0), color=colour, marker=".",
+                label=f"{name} ({len(records)} seed{'s' * (len(records) > 1)})")
+        ax.fill_between(steps, values.min(0), values.max(0), color=colour, alpha=0.2)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("validation return (val mAP points gained - label cost)")
+    ax.set_title("learned agents: validation return (band: lowest to highest seed)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    _save(fig, path)
+    return {name: len(records) for name, records in agents.items()}

@@ -120,3 +120,20 @@ def test_every_algorithm_trains(algo, root, tmp_path):
                                                                   "dqn": 72}[algo]
     assert (tmp_path / f"{algo}.zip").exists()
 
+
+
+def test_learning_curves_pool_seeds_into_one_band(model, tmp_path, capsys):
+    """`wsl-gym curves` draws one curve per agent: NAME_s0 and NAME_s1 are its seeds."""
+    record = json.loads(model.with_suffix(".json").read_text())
+    for seed, shift in ((0, 0.0), (1, 1.0)):
+        moved = [{**e, "mean_return": e["mean_return"] + shift} for e in record["evaluations"]]
+        (tmp_path / f"agent_s{seed}.json").write_text(json.dumps({**record,
+                                                                  "evaluations": moved}))
+    (tmp_path / "other.json").write_text(json.dumps(record))
+    out = tmp_path / "curves.png"
+    models = [tmp_path / n for n in ("agent_s0.zip", "agent_s1.zip", "other.zip")]
+    assert main(["curves", "--models", *map(str, models), "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "2 agent(s) (agent: 2 seed(s), other: 1 seed(s))" in capsys.readouterr().out
+    assert main(["curves", "--models", str(tmp_path / "missing.zip"), "--out", str(out)]) == 2
+    assert "missing.json is missing or holds no evaluations" in capsys.readouterr().err

@@ -267,6 +267,16 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_curves(args: argparse.Namespace) -> int:
+    from baselines.plots import plot_learning_curves
+
+    seeds = plot_learning_curves(args.models, args.out)
+    print(f"learning curves of {len(seeds)} agent(s) "
+          f"({', '.join(f'{name}: {n} seed(s)' for name, n in sorted(seeds.items()))}) "
+          f"written to {args.out}")
+    return 0
+
+
 def _cmd_diagnose(args: argparse.Namespace) -> int:
     import json
 
@@ -518,6 +528,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--budgets", default="10,40", help="comma-separated budgets")
     p.add_argument("--heuristics", type=int, default=3, help="best heuristics listed")
     p.set_defaults(func=_cmd_compare)
+
+    p = sub.add_parser(
+        "curves",
+        help="learning curves of trained agents: validation return vs env steps (PNG)",
+        description="From trained models' run records (.json beside each .zip), draw the "
+        "validation return against env steps; models named NAME_s<seed> are seeds of one "
+        "agent (mean, band from the lowest to the highest seed).",
+    )
+    p.add_argument("--models", type=Path, nargs="+", required=True, help="the models' .zip")
+    p.add_argument("--out", type=Path, default=Path("learning_curves.png"), help="PNG path")
+    p.set_defaults(func=_cmd_curves)
 
     p = sub.add_parser(
         "diagnose",
