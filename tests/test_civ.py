@@ -82,6 +82,11 @@ def test_same_seed_same_result_with_and_without_the_cache(setting, tmp_path):
         np.testing.assert_allclose(a.consistency, other.consistency)
     assert fresh.validate(det, 1, frame, dets).score == a.score
     assert fresh.extractions == 5  # the second call was answered from memory
+    # the plan names the stitched images without touching pixels: the cache's own files
+    checked, trials = CrossImageValidator(extractor, scenario.labeled, CIVConfig(seed=4)
+                                          ).plan(1, frame, dets)
+    assert checked.tolist() == [0] and len(trials) == 5
+    assert {f"{t.key}.npz" for t in trials} == {p.name for p in tmp_path.iterdir()}
 
 
 def test_batched_trials_match_the_one_at_a_time_reference(setting, tmp_path):

@@ -41,7 +41,7 @@ from wsl_gym.data.scenario import Frame
 from wsl_gym.detector.bank import Detections
 from wsl_gym.detector.online import OnlineDetector
 
-__all__ = ["CIVConfig", "CIVResult", "CrossImageValidator", "paste", "paste_box"]
+__all__ = ["CIVConfig", "CIVResult", "CrossImageValidator", "Trial", "paste", "paste_box"]
 
 
 @dataclass(frozen=True)
@@ -114,7 +114,7 @@ def paste_at(target: np.ndarray, crop: np.ndarray, box: np.ndarray) -> np.ndarra
 
 
 @dataclass(frozen=True)
-class _Trial:
+class Trial:
     """One planned CIV trial: which detection, class, target frame, source pixel box and
     pasted box, and the key of its stitched image."""
 
@@ -172,7 +172,7 @@ class CrossImageValidator:
         return self._images[path]
 
     def _plan(self, frame: Frame, detection: int, c: int, box: np.ndarray, target: Frame,
-              rng: np.random.Generator) -> _Trial:
+              rng: np.random.Generator) -> Trial:
         """A trial's draws and the key of its stitched image (no pixel work)."""
         x1, y1, x2, y2 = (int(v) for v in np.round(box))
         x1, y1 = max(x1, 0), max(y1, 0)
@@ -182,15 +182,15 @@ class CrossImageValidator:
         key = hashlib.sha256(repr((str(frame.image_path), (x1, y1, x2, y2),
                                    str(target.image_path), pasted.tolist())).encode()
                              ).hexdigest()[:32]
-        return _Trial(detection, c, target, (x1, y1, x2, y2), pasted, key)
+        return Trial(detection, c, target, (x1, y1, x2, y2), pasted, key)
 
-    def _stitch(self, frame: Frame, trial: _Trial) -> np.ndarray:
+    def _stitch(self, frame: Frame, trial: Trial) -> np.ndarray:
         """The stitched image of a trial: the source crop pasted at its drawn box."""
         x1, y1, x2, y2 = trial.source_box
         crop = self._image(frame.image_path)[y1:y2 + 1, x1:x2 + 1]
         return paste_at(self._image(trial.target.image_path), crop, trial.pasted)
 
-    def _scoring_rows(self, detector: OnlineDetector, frame: Frame, trials: list[_Trial]
+    def _scoring_rows(self, detector: OnlineDetector, frame: Frame, trials: list[Trial]
                       ) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Per stitched image of ``trials``: RoI boxes (P, 4), kernel rows against the
         detector's centres (P, M) and refinement features (P, r). From memory, else from
@@ -234,9 +234,10 @@ class CrossImageValidator:
             atomic_write_bytes(self.cache_dir / f"{key}.npz", buf.getvalue())
         return boxes, feats
 
-    def validate(self, detector: OnlineDetector, frame_index: int, frame: Frame,
-                 detections: Detections) -> CIVResult:
-        """CIV of ``frame`` (index ``frame_index`` of its split) and its ``detections``."""
+    def plan(self, frame_index: int, frame: Frame, detections: Detections
+             ) -> tuple[np.ndarray, list[Trial]]:
+        """The detections CIV checks (indices, best first) and their trials, drawn without
+        touching pixels: each trial's ``key`` names the stitched image it needs."""
         cfg = self.config
         confident = np.flatnonzero(detections.scores >= cfg.threshold)
         checked = confident[np.argsort(-detections.scores[confident], kind="stable")]
@@ -253,6 +254,13 @@ class CrossImageValidator:
             for _ in range(cfg.trials):
                 target = targets[int(rng.integers(len(targets)))]
                 trials.append(self._plan(frame, k, c, box, target, rng))
+        return checked, trials
+
+    def validate(self, detector: OnlineDetector, frame_index: int, frame: Frame,
+                 detections: Detections) -> CIVResult:
+        """CIV of ``frame`` (index ``frame_index`` of its split) and its ``detections``."""
+        cfg = self.config
+        checked, trials = self.plan(frame_index, frame, detections)
         rows = self._scoring_rows(detector, frame, trials)
         scores: list[list[float]] = [[] for _ in checked]
         for t in trials:

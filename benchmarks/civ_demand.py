@@ -1,0 +1,72 @@
+"""How many stitched images CIV needs: distinct per episode, and new against earlier ones.
+
+Random valid actions (query, pseudo-label, skip) over the whole stream (or ``--window``
+frames), CIV on, as in ``env_speed.py`` without ``--query-only``. CIV's scoring is replaced
+by its planning (:meth:`~wsl_gym.scoring.civ.CrossImageValidator.plan`: each trial's
+stitched image named without touching pixels) and every frame is reported as failing; a
+random policy's actions do not read CIV (its action mask does not depend on it), so the
+episodes, their retrains and the detections CIV is asked about are those of the real run.
+What it prints bounds any cache of stitched images: each one costs an extraction the first
+time (``benchmarks/extraction_speed.py``) and its kernel rows (300 x M float32) after.
+
+    python benchmarks/civ_demand.py [--scenario large-shift] [--episodes 6] [--budget 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import wsl_gym
+from wsl_gym.scoring import civ
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--scenario", default="large-shift")
+    parser.add_argument("--episodes", type=int, default=6)
+    parser.add_argument("--budget", type=int, default=20)
+    parser.add_argument("--window", type=int, default=None, help="frames per episode")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    planned: list[set[str]] = []
+    calls = [0]
+
+    def plan_only(self, detector, frame_index, frame, detections) -> civ.CIVResult:
+        checked, trials = self.plan(frame_index, frame, detections)
+        planned[-1].update(t.key for t in trials)
+        calls[0] += 1
+        none = np.zeros(len(checked))
+        return civ.CIVResult(checked, none.astype(np.int64), none, none.astype(bool), 0.0,
+                             False)
+
+    civ.CrossImageValidator.validate = plan_only
+    env = gym.make(wsl_gym.ENV_IDS[0], scenario=args.scenario, window=args.window,
+                   budget=args.budget, report_test=False)
+    seen: set[str] = set()
+    for episode in range(args.episodes):
+        planned.append(set())
+        calls[0] = 0
+        rng = np.random.default_rng(episode)
+        start = time.perf_counter()
+        env.reset(seed=episode)
+        steps, done = 0, False
+        while not done:
+            action = int(rng.choice(np.flatnonzero(env.unwrapped.action_masks())))
+            _, _, done, _, _ = env.step(action)
+            steps += 1
+        keys = planned[-1]
+        print(f"episode {episode}: {steps} frames, {calls[0]} cross-validated, "
+              f"{len(keys)} stitched images ({len(keys - seen)} not in earlier episodes); "
+              f"{time.perf_counter() - start:.0f} s", flush=True)
+        seen |= keys
+    print(f"stitched images over {args.episodes} episodes: {len(seen)}")
+
+
+if __name__ == "__main__":
+    main()
