@@ -20,6 +20,7 @@ import time
 import gymnasium as gym
 import numpy as np
 import torch
+from episodes import random_episode
 
 import wsl_gym
 from wsl_gym.scoring import civ
@@ -52,14 +53,8 @@ def main() -> None:
     for episode in range(args.episodes):
         planned.append(set())
         calls[0] = 0
-        rng = np.random.default_rng(episode)
         start = time.perf_counter()
-        env.reset(seed=episode)
-        steps, done = 0, False
-        while not done:
-            action = int(rng.choice(np.flatnonzero(env.unwrapped.action_masks())))
-            _, _, done, _, _ = env.step(action)
-            steps += 1
+        steps = random_episode(env, episode)
         keys = planned[-1]
         print(f"episode {episode}: {steps} frames, {calls[0]} cross-validated, "
               f"{len(keys)} stitched images ({len(keys - seen)} not in earlier episodes); "

@@ -20,22 +20,15 @@ import resource
 import time
 
 import gymnasium as gym
-import numpy as np
 import torch
+from episodes import random_episode
 
 import wsl_gym
 
 
 def run(env: gym.Env, policy: str, seed: int) -> tuple[int, float]:
-    rng = np.random.default_rng(seed)
     start = time.perf_counter()
-    env.reset(seed=seed)
-    steps, done = 0, False
-    while not done:
-        mask = env.unwrapped.action_masks()
-        action = 0 if policy == "skip" else int(rng.choice(np.flatnonzero(mask)))
-        _, _, done, _, _ = env.step(action)
-        steps += 1
+    steps = random_episode(env, seed, skip_only=policy == "skip")
     return steps, time.perf_counter() - start
 
 

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from episodes import random_episode
 
 GB = 2**30
 
@@ -33,18 +34,6 @@ def pss_bytes(pid: int) -> int:
     raise RuntimeError(f"no Pss line in /proc/{pid}/smaps_rollup")
 
 
-def episode(env, seed: int) -> int:
-    """One episode of random valid actions; returns its steps."""
-    rng = np.random.default_rng(seed)
-    env.reset(seed=seed)
-    steps, done = 0, False
-    while not done:
-        action = int(rng.choice(np.flatnonzero(env.unwrapped.action_masks())))
-        _, _, done, _, _ = env.step(action)
-        steps += 1
-    return steps
-
-
 def one_env(args: argparse.Namespace) -> None:
     """Runs in a fresh process: peak RSS of a full-action episode."""
     import gymnasium as gym
@@ -54,7 +43,7 @@ def one_env(args: argparse.Namespace) -> None:
     env = gym.make(wsl_gym.ENV_IDS[0], scenario=args.scenario, window=args.window,
                    budget=args.budget)
     start = time.perf_counter()
-    steps = episode(env, 0)
+    steps = random_episode(env, 0)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     print(f"one env, full actions with CIV, {steps} steps in {time.perf_counter() - start:.0f} "
           f"s: peak RSS {peak / GB:.2f} GB (goal 3), PSS now {pss_bytes(os.getpid()) / GB:.2f} GB")

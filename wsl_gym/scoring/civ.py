@@ -171,7 +171,7 @@ class CrossImageValidator:
             self._images[path] = read_image(path)
         return self._images[path]
 
-    def _plan(self, frame: Frame, detection: int, c: int, box: np.ndarray, target: Frame,
+    def _plan_trial(self, frame: Frame, detection: int, c: int, box: np.ndarray, target: Frame,
               rng: np.random.Generator) -> Trial:
         """A trial's draws and the key of its stitched image (no pixel work)."""
         x1, y1, x2, y2 = (int(v) for v in np.round(box))
@@ -253,7 +253,7 @@ class CrossImageValidator:
                                          *(int(v) for v in np.round(box))))
             for _ in range(cfg.trials):
                 target = targets[int(rng.integers(len(targets)))]
-                trials.append(self._plan(frame, k, c, box, target, rng))
+                trials.append(self._plan_trial(frame, k, c, box, target, rng))
         return checked, trials
 
     def validate(self, detector: OnlineDetector, frame_index: int, frame: Frame,
