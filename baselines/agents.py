@@ -33,6 +33,7 @@ from stable_baselines3.common.vec_env import (
 
 import wsl_gym
 from baselines.evaluation import SB3Agent, run_record
+from wsl_gym import zoo
 from wsl_gym._io import atomic_write_json
 from wsl_gym._progress import progress_bar
 from wsl_gym.envs import PacingShaping, SB3VecEnv, StreamLabelingVectorEnv
@@ -257,8 +258,9 @@ def load_agent(path: str | Path, env: gym.Env | None = None,
                deterministic: bool = False) -> SB3Agent:
     """The model saved at ``path`` (``.zip``; its ``.json`` says the algorithm) as a policy
     (sampled or argmax actions, :class:`~baselines.evaluation.SB3Agent`). With ``env``, a
-    model trained on other observation or action spaces is refused."""
-    path = Path(path)
+    model trained on other observation or action spaces is refused. ``zoo:NAME`` loads a
+    model of the package's zoo (:mod:`wsl_gym.zoo`)."""
+    path = Path(zoo.resolve(str(path)))
     if not path.exists():
         raise FileNotFoundError(f"no model at {path}")
     meta = run_record(path)

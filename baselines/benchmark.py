@@ -41,6 +41,7 @@ from baselines.policies import (
     Supervised,
     UniformRandom,
 )
+from wsl_gym import zoo
 from wsl_gym._io import atomic_write_bytes, atomic_write_json
 from wsl_gym._progress import progress_bar
 
@@ -95,6 +96,7 @@ def is_model(policy: str) -> bool:
 
 def policy_name(policy: str) -> str:
     """The rows' name of a policy: its own, or ``<algo>:<model>`` for a trained model."""
+    policy = zoo.resolve(policy)
     if not is_model(policy):
         return policy
     algo = run_record(policy).get("config", {}).get("algo", "sb3")
@@ -136,7 +138,8 @@ def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequenc
                   out: str | Path, jobs: int = 2, settings: dict | None = None,
                   policies: Sequence[str] | None = None, progress: bool = True,
                   engine: str = "process", address: str | None = None) -> list[dict]:
-    """Run every policy (or those named in ``policies``: paper policies or model paths) x
+    """Run every policy (or those named in ``policies``: paper policies, model paths or
+    ``zoo:NAME``, :mod:`wsl_gym.zoo`) x
     budget x trial on each scenario; write the results into ``out``, beside the rows of
     other (scenario, policy, budget, trial) keys already there (the rows finished so far stay in
     ``results.partial.json`` until the run ends, and a rerun with the same env
@@ -152,6 +155,7 @@ def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequenc
 
         import_ray("the ray engine")  # before any work: the hint, not a late traceback
     settings = dict(settings or {})
+    policies = None if policies is None else [zoo.resolve(name) for name in policies]
     known = {name: budgeted for name, (_, budgeted) in paper_policies().items()}
     for name in policies or ():
         if is_model(name):

@@ -18,6 +18,7 @@ from scipy import stats
 
 from baselines.benchmark import AL_POLICIES, policy_name
 from baselines.evaluation import agent_group, run_record
+from wsl_gym import zoo
 
 __all__ = ["STREAM_BASED", "compare_table", "confidence_interval"]
 
@@ -46,7 +47,7 @@ def _cell(values: list[float]) -> str:
 def _run_records(models: Sequence[str | Path]) -> dict[str, list[dict]]:
     """Run records of the models, by agent group."""
     out: dict[str, list[dict]] = {}
-    for model in models:
+    for model in map(zoo.resolve, map(str, models)):
         record = run_record(model)
         if not record:
             raise FileNotFoundError(f"no run record {Path(model).with_suffix('.json')} "

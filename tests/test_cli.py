@@ -10,7 +10,7 @@ import pytest
 from wsl_gym.cli import build_parser, main
 
 SUBCOMMANDS = ["make-scenario", "show-scenario", "train-rpn", "prepare", "seed", "benchmark",
-               "train", "evaluate", "compare", "curves", "diagnose", "sweep", "demo"]
+               "train", "evaluate", "compare", "curves", "diagnose", "sweep", "zoo", "demo"]
 
 
 def test_every_subcommand_is_listed():

@@ -277,6 +277,19 @@ def _cmd_curves(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_zoo(args: argparse.Namespace) -> int:
+    from wsl_gym import zoo
+
+    if args.add:
+        target = zoo.add(args.add, args.models)
+        print(f"added {args.add} to the zoo ({target})")
+    elif args.models:
+        raise ValueError("--models goes with --add NAME")
+    for name in zoo.names():
+        print(zoo.describe(name))
+    return 0
+
+
 def _cmd_diagnose(args: argparse.Namespace) -> int:
     import json
 
@@ -504,7 +517,8 @@ def build_parser() -> argparse.ArgumentParser:
         "elsewhere) for each budget and trial; add its rows to --out's results and redraw "
         "Table I and Fig. 3.",
     )
-    p.add_argument("--policy", type=Path, required=True, help="the model's .zip")
+    p.add_argument("--policy", required=True,
+                   help="the model's .zip, or zoo:NAME for a model of the zoo (wsl-gym zoo)")
     p.add_argument("--scenario", default="large-shift", help="preset name or scenario dir")
     p.add_argument("--trials", type=int, default=5, help="trials (detector and episode seeds)")
     p.add_argument("--budgets", default="10,40", help="comma-separated budgets")
@@ -570,6 +584,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--address", default=None, help="Ray cluster address (default: local)")
     _add_env_arguments(p)
     p.set_defaults(func=_cmd_sweep)
+
+    p = sub.add_parser(
+        "zoo",
+        help="list the trained selection policies shipped in the package (zoo:NAME)",
+        description="List the model zoo, one model per line, its name first (run one with "
+        "`wsl-gym evaluate --policy zoo:NAME`). --add NAME --models M_s*.zip copies into the "
+        "zoo, as NAME, the seed with the best validation return (mean of its last 5 "
+        "evaluations), with its run record.",
+    )
+    p.add_argument("--add", metavar="NAME", default=None, help="add a model under this name")
+    p.add_argument("--models", type=Path, nargs="*", default=[],
+                   help="with --add: the seeds' .zip files to pick from")
+    p.set_defaults(func=_cmd_zoo)
 
     p = sub.add_parser(
         "demo",
