@@ -181,6 +181,15 @@ class _ProgressBar(BaseCallback):
         self.bar.close()
 
 
+def acts_greedily(cls: type) -> bool:
+    """True for value-based algorithms (DQN): their non-deterministic actions are
+    epsilon-greedy exploration drawn from numpy's global generator, not a policy to sample,
+    so they are evaluated greedily."""
+    from stable_baselines3 import DQN
+
+    return issubclass(cls, DQN)
+
+
 def planned_timesteps(model, timesteps: int) -> tuple[int, str]:
     """The env steps ``model.learn(timesteps)`` runs, and why they differ when they do:
     SB3 collects whole rollouts, of ``n_steps`` per env (PPO, A2C, MaskablePPO) or
@@ -216,7 +225,8 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True) -> dict:
         Eval = EvalCallback
     every = max(1, config.eval_every // config.n_envs)
     evaluation = Eval(eval_env, n_eval_episodes=config.eval_episodes, eval_freq=every,
-                      log_path=str(out) + "_checkpoints", deterministic=False, verbose=0)
+                      log_path=str(out) + "_checkpoints", deterministic=acts_greedily(cls),
+                      verbose=0)
     callbacks = [evaluation, CheckpointCallback(max(1, config.checkpoint_every // config.n_envs),
                                                 str(out) + "_checkpoints", out.name)]
     if progress:
@@ -257,7 +267,8 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True) -> dict:
 def load_agent(path: str | Path, env: gym.Env | None = None,
                deterministic: bool = False) -> SB3Agent:
     """The model saved at ``path`` (``.zip``; its ``.json`` says the algorithm) as a policy
-    (sampled or argmax actions, :class:`~baselines.evaluation.SB3Agent`). With ``env``, a
+    (sampled or argmax actions, :class:`~baselines.evaluation.SB3Agent`; DQN always argmax,
+    :func:`acts_greedily`). With ``env``, a
     model trained on other observation or action spaces is refused. ``zoo:NAME`` loads a
     model of the package's zoo (:mod:`wsl_gym.zoo`)."""
     path = Path(zoo.resolve(str(path)))
@@ -277,4 +288,4 @@ def load_agent(path: str | Path, env: gym.Env | None = None,
                 raise ValueError(f"model {path} was trained on the {what} {theirs}, this env "
                                  f"has {ours}: it cannot act here")
     return SB3Agent(model, name=path.stem, trained_with=meta["config"].get("env", {}),
-                    deterministic=deterministic)
+                    deterministic=deterministic or acts_greedily(type(model)))

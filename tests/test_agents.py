@@ -13,6 +13,7 @@ from stable_baselines3 import PPO
 import wsl_gym
 from baselines.agents import TrainConfig, load_agent, make_vec_env, stream_split, train
 from baselines.benchmark import run_benchmark
+from baselines.evaluation import run_episode
 from wsl_gym.cli import main
 
 # CIV is tested elsewhere; the model sees observation v1, which loading, the benchmark and
@@ -118,7 +119,14 @@ def test_every_algorithm_trains(algo, root, tmp_path):
     # DQN): what train announced is what SB3 ran
     assert record["env_steps"] == record["timesteps_planned"] == {"ppo": 128, "a2c": 72,
                                                                   "dqn": 72}[algo]
-    assert (tmp_path / f"{algo}.zip").exists()
+    # DQN's sampled actions are exploration from numpy's global generator: it is evaluated
+    # greedily, so that every algorithm's evaluation repeats by seed
+    env = gym.make(wsl_gym.ENV_IDS[0], scenario=root, window=20, budget=3, cross_validate=False)
+    agent = load_agent(tmp_path / f"{algo}.zip", env)
+    assert agent.deterministic == (algo == "dqn")
+    runs = [run_episode(agent, env, seed=3) for _ in range(2)]
+    assert runs[0]["queried_frames"] == runs[1]["queried_frames"]
+    assert runs[0]["map_test"] == runs[1]["map_test"]
 
 
 
