@@ -32,13 +32,14 @@ from stable_baselines3.common.vec_env import (
 )
 
 import wsl_gym
-from baselines.evaluation import SB3Agent, run_record
+from baselines.evaluation import SB3Agent, run_episode, run_record
 from wsl_gym import zoo
 from wsl_gym._io import atomic_write_json
 from wsl_gym._progress import progress_bar
 from wsl_gym.envs import PacingShaping, SB3VecEnv, StreamLabelingVectorEnv
 
-__all__ = ["ALGORITHMS", "TrainConfig", "algorithm", "load_agent", "make_vec_env", "train"]
+__all__ = ["ALGORITHMS", "TrainConfig", "algorithm", "checkpoints", "heldout_gains", "load_agent",
+           "make_vec_env", "train"]
 
 ALGORITHMS = ("ppo", "a2c", "dqn", "maskable_ppo")
 """Names ``--algo`` takes: SB3's PPO, A2C, DQN and sb3-contrib's MaskablePPO."""
@@ -289,3 +290,47 @@ def load_agent(path: str | Path, env: gym.Env | None = None,
                                  f"has {ours}: it cannot act here")
     return SB3Agent(model, name=path.stem, trained_with=meta["config"].get("env", {}),
                     deterministic=deterministic or acts_greedily(type(model)))
+
+
+def checkpoints(model: str | Path) -> list[tuple[int, Path]]:
+    """``(env steps, path)`` of a trained model's checkpoints (``<out>_checkpoints/``, as
+    :func:`train` writes them) and of the final model, in training order."""
+    model = Path(model)
+    found = []
+    for path in (model.parent / f"{model.stem}_checkpoints").glob(f"{model.stem}_*_steps.zip"):
+        steps = path.stem[len(model.stem) + 1:-len("_steps")]
+        if steps.isdigit():
+            found.append((int(steps), path))
+    return sorted(found) + [(run_record(model)["env_steps"], model)]
+
+
+def heldout_gains(model: str | Path, scenario: str | Path, trials: int, window: int | None
+                  ) -> dict[int, list[float]]:
+    """Held-out test mAP gain (points over the seed alone, Supervised, of the same trial)
+    of each checkpoint of ``model`` (:func:`checkpoints`), per trial: each plays the
+    benchmark's episode of ``trials`` trials on ``scenario`` at its training budget, with
+    its training env settings, frames ``window`` at a time (None: whole streams)."""
+    from baselines.benchmark import paper_policies
+
+    record = run_record(model)
+    if not record.get("config"):
+        raise FileNotFoundError(f"no run record {Path(model).with_suffix('.json')} beside "
+                                f"the model {model}")
+    config = record["config"]
+    cls, settings = algorithm(config["algo"]), config["env"]
+    gains: dict[int, list[float]] = {}
+    for trial in range(trials):
+        env = gym.make(wsl_gym.ENV_IDS[0], scenario=scenario, seed=trial,
+                       observation=settings.get("observation", "v0"),
+                       **({} if window is None else {"window": window}))
+        supervised = paper_policies()["supervised"][0](trial)
+        seed_map = run_episode(supervised, env, seed=trial,
+                               options={"budget": 0, **supervised.episode_options()})["map_test"]
+        for steps, path in checkpoints(model):
+            agent = SB3Agent(cls.load(path, device="cpu"), name=path.stem, trained_with=settings,
+                             deterministic=acts_greedily(cls))
+            row = run_episode(agent, env, seed=trial,
+                              options={"budget": settings["budget"], **agent.episode_options()})
+            gains.setdefault(steps, []).append(100 * (row["map_test"] - seed_map))
+        env.close()
+    return gains

@@ -101,33 +101,47 @@ def plot_al_ss(rows: list[dict], scenario: str, path: str | Path) -> None:
     _plot(rows, scenario, path, "+ss-positives", "AL + SS positives-only")
 
 
-def plot_learning_curves(models: list[str | Path], path: str | Path) -> dict[str, int]:
+def plot_learning_curves(models: list[str | Path], path: str | Path,
+                         heldout: dict[str, dict[int, list[float]]] | None = None,
+                         heldout_name: str = "held out") -> dict[str, int]:
     """Validation return against env steps of trained models (their run records'
     ``evaluations``, :func:`baselines.agents.train`): models named ``NAME_s<seed>`` are seeds
     of one agent, drawn as their mean with a band from the lowest to the highest seed at
-    the evaluations all of them reached. Returns each agent's seed count."""
+    the evaluations all of them reached. With ``heldout`` (per model, its checkpoints'
+    held-out test mAP gains per trial, :func:`baselines.agents.heldout_gains`), a second
+    panel draws those the same way (each seed's mean over trials). Returns each agent's
+    seed count."""
     agents: dict[str, list[dict]] = {}
+    gains: dict[str, list[dict[int, float]]] = {}
     for model in models:
         record = run_record(model)
         if not record.get("evaluations"):
             raise ValueError(f"{Path(model).with_suffix('.json')} is missing or holds no "
                              f"evaluations: not a run record of `wsl-gym train`")
-        agents.setdefault(SEED_SUFFIX.sub("", Path(model).stem), []).append(record)
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
-    for k, (name, records) in enumerate(sorted(agents.items())):
-        curves = [{e["timesteps"]: e["mean_return"] for e in r["evaluations"]}
-                  for r in records]
-        steps = sorted(set.intersection(*(set(c) for c in curves)))
-        values = np.array([[c[t] for t in steps] for c in curves])
-        colour = f"C{k % 10}"
-        ax.plot(steps, values.mean(0), color=colour, marker=".",
-                label=f"{name} ({len(records)} seed{'s' * (len(records) > 1)})")
-        ax.fill_between(steps, values.min(0), values.max(0), color=colour, alpha=0.2)
-    ax.set_xlabel("env steps")
-    ax.set_ylabel("validation return (val mAP points gained - label cost)")
-    ax.set_title("learned agents: validation return (band: lowest to highest seed)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+        name = SEED_SUFFIX.sub("", Path(model).stem)
+        agents.setdefault(name, []).append(
+            {e["timesteps"]: e["mean_return"] for e in record["evaluations"]})
+        if heldout is not None:
+            gains.setdefault(name, []).append(
+                {t: float(np.mean(g)) for t, g in heldout[str(model)].items()})
+    panels = [("validation return (val mAP points gained - label cost)", agents)]
+    if heldout is not None:
+        panels.append((f"{heldout_name}: test mAP gain over the seed (points)", gains))
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), dpi=120,
+                             squeeze=False)
+    for ax, (ylabel, curves_of) in zip(axes[0], panels, strict=True):
+        for k, (name, curves) in enumerate(sorted(curves_of.items())):
+            steps = sorted(set.intersection(*(set(c) for c in curves)))
+            values = np.array([[c[t] for t in steps] for c in curves])
+            colour = f"C{k % 10}"
+            ax.plot(steps, values.mean(0), color=colour, marker=".",
+                    label=f"{name} ({len(curves)} seed{'s' * (len(curves) > 1)})")
+            ax.fill_between(steps, values.min(0), values.max(0), color=colour, alpha=0.2)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle("learned agents (band: lowest to highest seed)", fontsize=10)
     fig.tight_layout()
     _save(fig, path)
     return {name: len(records) for name, records in agents.items()}

@@ -11,7 +11,15 @@ import pytest
 from stable_baselines3 import PPO
 
 import wsl_gym
-from baselines.agents import TrainConfig, load_agent, make_vec_env, stream_split, train
+from baselines.agents import (
+    TrainConfig,
+    checkpoints,
+    heldout_gains,
+    load_agent,
+    make_vec_env,
+    stream_split,
+    train,
+)
 from baselines.benchmark import run_benchmark
 from baselines.evaluation import run_episode
 from wsl_gym.cli import main
@@ -145,3 +153,25 @@ def test_learning_curves_pool_seeds_into_one_band(model, tmp_path, capsys):
     assert "2 agent(s) (agent: 2 seed(s), other: 1 seed(s))" in capsys.readouterr().out
     assert main(["curves", "--models", str(tmp_path / "missing.zip"), "--out", str(out)]) == 2
     assert "missing.json is missing or holds no evaluations" in capsys.readouterr().err
+
+
+def test_heldout_gains_are_the_benchmarks_gain_over_supervised(model, root, tmp_path, capsys):
+    """Each checkpoint plays the benchmark's episode: its gain is the benchmark's test mAP
+    of the model minus Supervised's, trial by trial; `curves --heldout` draws them."""
+    copy = tmp_path / "agent_s0.zip"
+    copy.write_bytes(model.read_bytes())
+    copy.with_suffix(".json").write_text(model.with_suffix(".json").read_text())
+    (tmp_path / "agent_s0_checkpoints").mkdir()
+    (tmp_path / "agent_s0_checkpoints" / "agent_s0_64_steps.zip").write_bytes(model.read_bytes())
+    steps = json.loads(model.with_suffix(".json").read_text())["env_steps"]
+    assert [s for s, _ in checkpoints(copy)] == [64, steps]
+    gains = heldout_gains(copy, root, trials=2, window=20)
+    rows = run_benchmark([root], 2, [3], tmp_path / "bench", jobs=1, progress=False,
+                         policies=["supervised", str(copy)], settings={"window": 20})
+    test = {(r["policy"], r["trial"]): r["map_test"] for r in rows}
+    expected = [100 * (test["maskable_ppo:agent_s0", t] - test["supervised", t]) for t in (0, 1)]
+    assert gains[64] == gains[steps] == pytest.approx(expected, abs=1e-9)
+    out = tmp_path / "curves.png"
+    assert main(["curves", "--models", str(copy), "--out", str(out), "--heldout", str(root),
+                 "--trials", "1", "--window", "20"]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

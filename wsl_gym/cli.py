@@ -270,7 +270,19 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 def _cmd_curves(args: argparse.Namespace) -> int:
     from baselines.plots import plot_learning_curves
 
-    seeds = plot_learning_curves(args.models, args.out)
+    heldout = None
+    if args.heldout is not None:
+        from baselines.agents import heldout_gains
+        from wsl_gym._progress import progress_bar
+        from wsl_gym.envs.assets import resolve_scenario
+
+        scenario = resolve_scenario(args.heldout)
+        heldout = {}
+        with progress_bar(len(args.models), desc="models on the held-out scenario") as bar:
+            for model in args.models:
+                heldout[str(model)] = heldout_gains(model, scenario, args.trials, args.window)
+                bar.update()
+    seeds = plot_learning_curves(args.models, args.out, heldout, Path(str(args.heldout)).name)
     print(f"learning curves of {len(seeds)} agent(s) "
           f"({', '.join(f'{name}: {n} seed(s)' for name, n in sorted(seeds.items()))}) "
           f"written to {args.out}")
@@ -548,10 +560,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="learning curves of trained agents: validation return vs env steps (PNG)",
         description="From trained models' run records (.json beside each .zip), draw the "
         "validation return against env steps; models named NAME_s<seed> are seeds of one "
-        "agent (mean, band from the lowest to the highest seed).",
+        "agent (mean, band from the lowest to the highest seed). With --heldout, a second "
+        "panel: each checkpoint's held-out test mAP gain over the seed, mean over trials.",
     )
     p.add_argument("--models", type=Path, nargs="+", required=True, help="the models' .zip")
     p.add_argument("--out", type=Path, default=Path("learning_curves.png"), help="PNG path")
+    p.add_argument("--heldout", default=None, metavar="SCENARIO",
+                   help="also play every checkpoint on this held-out scenario (preset name or "
+                   "dir) at its training budget and draw its test mAP gain over the seed")
+    p.add_argument("--trials", type=int, default=3, help="with --heldout: trials per checkpoint")
+    _add_window_argument(p)
     p.set_defaults(func=_cmd_curves)
 
     p = sub.add_parser(
