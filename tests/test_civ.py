@@ -12,6 +12,7 @@ from wsl_gym.detector.bank import Detections
 from wsl_gym.detector.protocol import seed_detector
 from wsl_gym.features.extractor import FeatureExtractor
 from wsl_gym.scoring import CIVConfig, CrossImageValidator, paste
+from wsl_gym.scoring.civ import _RowsStore
 
 
 @pytest.mark.parametrize(("size", "expected"), [(50, 50), (90, 60), (10, 60)])
@@ -82,6 +83,14 @@ def test_same_seed_same_result_with_and_without_the_cache(setting, tmp_path):
         np.testing.assert_allclose(a.consistency, other.consistency)
     assert fresh.validate(det, 1, frame, dets).score == a.score
     assert fresh.extractions == 5  # the second call was answered from memory
+    # with no memory the disk cache answers, the same verdicts and consistencies
+    forgetful = CrossImageValidator(extractor, scenario.labeled, CIVConfig(seed=4), tmp_path)
+    forgetful.memory_bytes = 0
+    for _ in range(2):
+        d = forgetful.validate(det, 1, frame, dets)
+        np.testing.assert_array_equal(a.successes, d.successes)
+        np.testing.assert_allclose(a.consistency, d.consistency)
+    assert forgetful.extractions == 0 and len(forgetful._rows) == 0
     # the plan names the stitched images without touching pixels: the cache's own files
     checked, trials = CrossImageValidator(extractor, scenario.labeled, CIVConfig(seed=4)
                                           ).plan(1, frame, dets)
@@ -118,3 +127,20 @@ def test_only_confident_detections_are_checked(setting):
     result = civ.validate(det, 2, frame, low)
     assert len(result.detections) == 0 and not result.passed and result.score == 0.0
     assert civ.extractions == 0
+
+
+def test_the_memory_store_drops_the_oldest_past_its_byte_bound():
+    store = _RowsStore(limit=1000)
+    sizes = [300, 400, 200, 500, 100]
+    for k, n in enumerate(sizes):
+        store.put(f"k{k}", (np.zeros(n, np.uint8),))
+        kept = [j for j in range(k + 1) if f"k{j}" in store]
+        # brute force: the newest entries whose sizes fit in the bound
+        expected = []
+        for j in range(k, -1, -1):
+            if sum(sizes[i] for i in expected) + sizes[j] > 1000:
+                break
+            expected.insert(0, j)
+        assert kept == expected and store.nbytes == sum(sizes[j] for j in kept) <= 1000
+    store.put("k4", (np.zeros(50, np.uint8),))  # a replaced entry is counted once
+    assert store.nbytes == sizes[2] + sizes[3] + 50 and len(store) == 3

@@ -126,17 +126,38 @@ class Trial:
     key: str
 
 
-MEMORY_ENTRIES = 4000
-"""Stitched images whose scoring inputs (kernel rows against the seed's centres and
-refinement features: ~1.5 MB at M = 1,000) are kept in memory, about the confident
-detections of a 1,500-frame stream; older ones are dropped first and rebuilt
-from the disk cache of stitched RoIs when needed."""
+MEMORY_BYTES = 512 * 2**20
+"""Bytes of stitched images' scoring inputs (kernel rows against the seed's centres and
+refinement features: ~1.4 MB an image at M = 1,000) kept in memory; older ones are dropped
+first and rebuilt from the disk cache of stitched RoIs when needed. Each image is scored
+once per episode, so memory only serves later episodes of one process: the bound keeps a
+full-action episode's peak RSS ~1 GB lower than an unbounded store (975 images in a
+300-frame large-shift episode)."""
 
 
-def _bounded_put(store: OrderedDict, key: str, value) -> None:
-    store[key] = value
-    while len(store) > MEMORY_ENTRIES:
-        store.popitem(last=False)
+class _RowsStore:
+    """Scoring inputs by stitched image, oldest dropped first past ``limit`` bytes."""
+
+    def __init__(self, limit: int = MEMORY_BYTES) -> None:
+        self.limit, self.nbytes = limit, 0
+        self._items: OrderedDict[str, tuple[np.ndarray, ...]] = OrderedDict()
+
+    def __contains__(self, key: str) -> bool:
+        return key in self._items
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __getitem__(self, key: str) -> tuple[np.ndarray, ...]:
+        return self._items[key]
+
+    def put(self, key: str, value: tuple[np.ndarray, ...]) -> None:
+        if key in self._items:
+            self.nbytes -= sum(a.nbytes for a in self._items.pop(key))
+        self._items[key] = value
+        self.nbytes += sum(a.nbytes for a in value)
+        while self.nbytes > self.limit and self._items:
+            self.nbytes -= sum(a.nbytes for a in self._items.popitem(last=False)[1])
 
 
 class CrossImageValidator:
@@ -157,7 +178,8 @@ class CrossImageValidator:
         self._images: dict[Path, np.ndarray] = {}
         self._rows_basis = None
         self._targets_of: dict[int, list[Frame]] = {}
-        self._rows: OrderedDict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
+        self.memory_bytes = MEMORY_BYTES
+        self._rows = _RowsStore(self.memory_bytes)
         self.extractions = 0
 
     def _targets(self, c: int) -> list[Frame]:
@@ -197,8 +219,9 @@ class CrossImageValidator:
         the disk cache, else extracted, all missing images in one batch."""
         basis = detector.basis_
         if self._rows_basis is not basis:  # every copy and update of a seed shares its basis
-            self._rows_basis, self._rows = basis, OrderedDict()
-        missing = {t.key: t for t in trials if t.key not in self._rows}
+            self._rows_basis, self._rows = basis, _RowsStore(self.memory_bytes)
+        rows = {t.key: self._rows[t.key] for t in trials if t.key in self._rows}
+        missing = {t.key: t for t in trials if t.key not in rows}
         found = {key: self._load(key) for key in missing}
         todo = [t for key, t in missing.items() if found[key] is None]
         if todo:
@@ -213,9 +236,10 @@ class CrossImageValidator:
             start = 0
             for key, (boxes, f) in found.items():
                 stop = start + len(f)
-                _bounded_put(self._rows, key, (boxes, K[start:stop], R[start:stop]))
+                rows[key] = boxes, K[start:stop], R[start:stop]
+                self._rows.put(key, rows[key])
                 start = stop
-        return {t.key: self._rows[t.key] for t in trials}
+        return {t.key: rows[t.key] for t in trials}
 
     def _load(self, key: str) -> tuple[np.ndarray, np.ndarray] | None:
         if self.cache_dir is None:
