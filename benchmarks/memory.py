@@ -5,7 +5,8 @@ Memory-mapped caches (kernel rows, features) are shared by processes through the
 cache, so each process's RSS counts them in full: the figure for several processes is
 their summed PSS (proportional set size: a shared page counts 1/n in each of the n
 processes mapping it), read from ``/proc/<pid>/smaps_rollup`` (Linux). Goals: <= 3 GB peak
-RSS for the one env, <= 6 GB PSS in all for 4 workers.
+RSS for the one env (against a reference run whose CIV keeps every stitched image's
+scoring rows in memory), <= 6 GB PSS in all for 4 workers.
 
     python benchmarks/memory.py [--scenario large-shift] [--num-envs 4] [--window 300]
 """
@@ -35,18 +36,26 @@ def pss_bytes(pid: int) -> int:
 
 
 def one_env(args: argparse.Namespace) -> None:
-    """Runs in a fresh process: peak RSS of a full-action episode."""
+    """Runs in a fresh process: peak RSS of a full-action episode (with ``--civ-memory``
+    unbounded: the reference, CIV keeping every stitched image's scoring rows)."""
     import gymnasium as gym
 
     import wsl_gym
+    from wsl_gym.scoring import civ
 
+    if args.part == "one-env-unbounded":
+        civ.MEMORY_BYTES = 2**62
     env = gym.make(wsl_gym.ENV_IDS[0], scenario=args.scenario, window=args.window,
                    budget=args.budget)
     start = time.perf_counter()
     steps = random_episode(env, 0)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    print(f"one env, full actions with CIV, {steps} steps in {time.perf_counter() - start:.0f} "
-          f"s: peak RSS {peak / GB:.2f} GB (goal 3), PSS now {pss_bytes(os.getpid()) / GB:.2f} GB")
+    store = ("CIV memory unbounded (reference)" if args.part == "one-env-unbounded"
+             else f"CIV memory {civ.MEMORY_BYTES / 2**20:.0f} MB")
+    print(f"one env, full actions with CIV, {store}, {steps} steps in "
+          f"{time.perf_counter() - start:.0f} s: peak RSS {peak / GB:.2f} GB (goal 3), PSS now "
+          f"{pss_bytes(os.getpid()) / GB:.2f} GB", flush=True)
+    return peak
 
 
 def workers(args: argparse.Namespace) -> None:
@@ -86,15 +95,24 @@ def main() -> None:
     parser.add_argument("--num-envs", type=int, default=4)
     parser.add_argument("--window", type=int, default=300)
     parser.add_argument("--budget", type=int, default=20)
-    parser.add_argument("--part", choices=["one-env", "workers"], default=None,
-                        help=argparse.SUPPRESS)
+    parser.add_argument("--part", choices=["one-env", "one-env-unbounded", "workers"],
+                        default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.part == "one-env":
-        return one_env(args)
+    if args.part in ("one-env", "one-env-unbounded"):
+        peak = one_env(args)
+        print(f"peak {peak}")
+        return None
     if args.part == "workers":
         return workers(args)
-    for part in ("one-env", "workers"):  # each in a fresh process: peaks do not mix
-        subprocess.run([sys.executable, __file__, *sys.argv[1:], "--part", part], check=True)
+    peaks = {}
+    for part in ("one-env", "one-env-unbounded", "workers"):  # fresh processes: peaks apart
+        out = subprocess.run([sys.executable, __file__, *sys.argv[1:], "--part", part],
+                             check=True, capture_output=True, text=True).stdout
+        print("\n".join(line for line in out.splitlines() if not line.startswith("peak ")))
+        peaks[part] = [int(line[5:]) for line in out.splitlines() if line.startswith("peak ")]
+        if part == "one-env-unbounded":
+            print(f"one env: peak RSS ratio to the unbounded reference "
+                  f"{peaks['one-env'][0] / peaks[part][0]:.2f}")
 
 
 if __name__ == "__main__":
