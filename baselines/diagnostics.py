@@ -3,10 +3,11 @@ ground truth after the fact (no agent sees them).
 
 - :func:`errors_table`: per policy, the kinds of the final model's top test detections
   (:mod:`wsl_gym.metrics.errors`) and the precision / recall of its pseudo-labels.
-- :func:`coverage_table`: what an AL row's ``queried_frames`` cover: the classes with a
-  non-difficult object in them, the stream sequences they come from, and the k-centre cost
-  of the image-level features (the mean Euclidean distance from each stream frame to its
-  nearest queried frame, the quantity k-means spreads its picks to lower).
+- :func:`coverage_table`: what an AL or learned row's ``queried_frames`` cover: the
+  classes with a non-difficult object in them, the stream sequences they come from, the
+  k-centre cost of the image-level features (the mean Euclidean distance from each stream
+  frame to its nearest queried frame, the quantity k-means spreads its picks to lower),
+  and where in the episode the queries fall.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from baselines.benchmark import AL_POLICIES, pooled_share
+from baselines.evaluation import agent_group
 from wsl_gym.data import Scenario
 
 __all__ = ["coverage_table", "errors_table", "query_coverage"]
@@ -49,20 +51,25 @@ def query_coverage(scenario: Scenario, image_features: np.ndarray,
 
 def coverage_table(rows: Sequence[dict], scenarios: dict[str, tuple[Scenario, np.ndarray]]
                    ) -> str:
-    """Markdown: per scenario, AL policy and budget, the mean over trials of the queried
-    frames' coverage beside the test mAP (×100); then per scenario and budget the Spearman
-    correlation over the AL rows of test mAP with each coverage figure (the feature cost
-    negated: lower is better covered). ``scenarios`` maps a row's scenario name to the
-    scenario and its stream image features."""
+    """Markdown: per scenario, AL policy or learned agent (rows ``<algo>:NAME_s<seed>``
+    pooled over seeds) and budget, the mean over trials of the queried frames' coverage
+    and where the queries fall, beside the test mAP (×100); then per scenario and budget
+    the Spearman correlation over the AL rows of test mAP with each coverage figure (the
+    feature cost negated: lower is better covered). ``scenarios`` maps a row's scenario
+    name to the scenario and its stream image features."""
     from scipy.stats import spearmanr
 
-    lines = ["| scenario | AL policy | budget | queries | classes covered | sequences "
-             "covered | feature cost | test mAP |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| scenario | AL policy or agent | budget | queries | classes covered | sequences "
+             "covered | feature cost | queries at (median, last) | test mAP |",
+             "|---|---|---|---|---|---|---|---|---|"]
     corr = ["", "| scenario | budget | AL rows | ρ(mAP, classes) | ρ(mAP, sequences) | "
             "ρ(mAP, −feature cost) |", "|---|---|---|---|---|---|"]
     for name, (scenario, features) in scenarios.items():
-        al = [r for r in rows if r["scenario"] == name and r["policy"] in AL_POLICIES]
-        coverage = [query_coverage(scenario, features, r["queried_frames"]) for r in al]
+        mine = [r for r in rows if r["scenario"] == name and (r["policy"] in AL_POLICIES
+                                                               or ":" in r["policy"])]
+        covered = [query_coverage(scenario, features, r["queried_frames"]) for r in mine]
+        al = [r for r in mine if r["policy"] in AL_POLICIES]
+        coverage = [c for r, c in zip(mine, covered, strict=True) if r["policy"] in AL_POLICIES]
         for budget in sorted({r["budget"] for r in al}):
             runs = [r for r in al if r["budget"] == budget]
             cov = [c for r, c in zip(al, coverage, strict=True) if r["budget"] == budget]
@@ -75,20 +82,37 @@ def coverage_table(rows: Sequence[dict], scenarios: dict[str, tuple[Scenario, np
             corr.append(f"| {name} | {budget} | {len(runs)} | " + " | ".join(cells) + " |")
         n_classes = len(scenario.class_names)
         n_sequences = len({f.sequence for f in scenario.stream})
-        for policy in AL_POLICIES:
-            for budget in sorted({r["budget"] for r in al if r["policy"] == policy}):
+        learned = sorted({agent_group(r["policy"]) for r in mine if ":" in r["policy"]})
+        for policy in [*AL_POLICIES, *learned]:
+            for budget in sorted({r["budget"] for r in mine
+                                  if agent_group(r["policy"]) == policy}):
                 key = (policy, budget)
-                runs = [r for r in al if (r["policy"], r["budget"]) == key]
-                cov = [c for r, c in zip(al, coverage, strict=True)
-                       if (r["policy"], r["budget"]) == key]
+                runs = [r for r in mine if (agent_group(r["policy"]), r["budget"]) == key]
+                cov = [c for r, c in zip(mine, covered, strict=True)
+                       if (agent_group(r["policy"]), r["budget"]) == key]
                 mean = {k: np.mean([c[k] for c in cov]) for k in cov[0]}
                 lines.append(
                     f"| {name} | {policy} | {budget} | "
                     f"{np.mean([r['queries_used'] for r in runs]):.1f} | "
                     f"{mean['classes']:.1f} of {n_classes} | "
                     f"{mean['sequences']:.1f} of {n_sequences} | {mean['feature_cost']:.2f} | "
+                    f"{_query_positions(runs)} | "
                     f"{100 * np.mean([r['map_test'] for r in runs]):.1f} |")
     return "\n".join(lines + corr) + "\n"
+
+
+def _query_positions(runs: Sequence[dict]) -> str:
+    """Where the runs' queries fall, as shares of their episodes (0: the first frame, 1:
+    the last): the median over all queries and the mean over runs of the last query.
+    ``-`` when a run lacks ``first_frame`` (rows written before it was recorded)."""
+    if any("first_frame" not in r or not r.get("frames") for r in runs):
+        return "-"
+    share = [[(q - r["first_frame"]) / max(r["frames"] - 1, 1) for q in r["queried_frames"]]
+             for r in runs]
+    last = [s[-1] for s in share if s]
+    if not last:
+        return "no queries"
+    return f"{np.median(np.concatenate(share)):.2f}, {np.mean(last):.2f}"
 
 
 def errors_table(rows: Sequence[dict]) -> str:

@@ -73,6 +73,7 @@ def run_episode(policy: Policy, env, seed: int, options: dict | None = None) -> 
     summary row."""
     start = time.perf_counter()
     obs, info = env.reset(seed=seed, options=options)
+    first_frame = info["frame_index"]
     policy.reset(env)
     total, terminated, truncated = 0.0, False, False
     queried, pseudo, skipped = [], [], 0
@@ -98,7 +99,8 @@ def run_episode(policy: Policy, env, seed: int, options: dict | None = None) -> 
         "pseudo_boxes": info["pseudo_boxes"],
         "pseudo_boxes_correct": info["pseudo_boxes_correct"],
         "pseudo_objects": info["pseudo_objects"],
-        "queried_frames": queried, "pseudo_label_actions": len(pseudo),
+        "first_frame": first_frame, "queried_frames": queried,
+        "pseudo_label_actions": len(pseudo),
         "frames": len(queried) + len(pseudo) + skipped,
         "wall_seconds": time.perf_counter() - start,
     }

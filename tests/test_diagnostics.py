@@ -64,3 +64,19 @@ def test_tables_average_over_trials(tiny):
     assert line.endswith("| 20.0 |")
     assert "| tiny | 2 | 2 | - | - | - |" in cov  # same frames, so no correlation
     assert errors_table(rows[4:]) == ""
+    assert line.split(" | ")[7] == "-"  # rows without first_frame: no positions
+
+
+def test_learned_agents_pool_seeds_and_say_where_their_queries_fall(tiny):
+    rows = [_row("ppo:agent_s0", 2, 0, 0.2, queried_frames=[10, 15], first_frame=10, frames=11),
+            _row("ppo:agent_s1", 2, 0, 0.4, queried_frames=[20], first_frame=0, frames=21,
+                 queries_used=1),
+            _row("k-means", 2, 0, 0.3, first_frame=0, frames=21)]
+    cov = coverage_table(rows, {"tiny": (tiny, np.zeros((len(tiny.stream), 2)))})
+    (line,) = [x for x in cov.splitlines() if x.startswith("| tiny | ppo:agent | 2 |")]
+    # shares of the episode: 0 and 0.5 (seed 0), 1.0 (seed 1); median 0.5, last 0.75
+    assert line.endswith("| 0.50, 0.75 | 30.0 |")
+    assert line.split(" | ")[3] == "1.5"  # queries, mean over the two seeds
+    (km,) = [x for x in cov.splitlines() if x.startswith("| tiny | k-means | 2 |")]
+    assert km.endswith("| 0.50, 1.00 | 30.0 |")  # frames 0 and 20: the first and the last
+    assert "| tiny | 2 | 1 | - | - | - |" in cov  # the correlation is over the AL rows only
