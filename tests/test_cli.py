@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import gymnasium as gym
 import pytest
 
 from wsl_gym.cli import build_parser, main
@@ -90,3 +91,18 @@ def test_diagnose_writes_diagnostics_md(tiny_features, tmp_path, capsys):
     assert "| tiny | k-means | 2 | 2.0 |" in text
     assert main(["diagnose", "--results", str(tmp_path / "none")]) == 2
     assert "none/results.json" in capsys.readouterr().err
+
+
+def test_training_env_settings_carry_the_label_cost(tiny_features):
+    from wsl_gym.cli import _env_settings
+
+    args = build_parser().parse_args(["train", "--out", "m", "--query-only", "--label-cost", "0"])
+    settings = _env_settings(args)
+    assert settings["label_cost"] == 0.0 and not settings["allow_pseudo_label"]
+    rewards = []
+    for cost in (0.0, 0.1):
+        env = gym.make("wsl_gym/StreamLabeling-v0", scenario=tiny_features[0].root,
+                       **{**settings, "label_cost": cost})
+        env.reset(seed=0)
+        rewards.append(env.step(1)[1])  # the same query, charged 0 and 0.1
+    assert rewards[0] - rewards[1] == pytest.approx(0.1)

@@ -210,7 +210,8 @@ ALGO_HELP = "ppo, a2c, dqn or maskable_ppo (default; sb3-contrib, uses the actio
 def _env_settings(args: argparse.Namespace) -> dict:
     return {"window": args.window, "budget": args.budget, "pseudo_label": args.pseudo_label,
             "cross_validate": not (args.no_civ or args.query_only),
-            "allow_pseudo_label": not args.query_only, "observation": args.observation}
+            "allow_pseudo_label": not args.query_only, "observation": args.observation,
+            "label_cost": args.label_cost}
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -383,6 +384,9 @@ def _add_env_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--observation", default="v0", choices=["v0", "v1"],
                    help="the env's observation: v0 (11 entries) or v1 (18: with class "
                    "coverage, novelty and pace; the -v1 ids)")
+    p.add_argument("--label-cost", type=float, default=0.1,
+                   help="reward charged per query, in val mAP points (default 0.1; 0: the "
+                   "benchmark's own objective, test mAP at a budget, whatever it costs)")
 
 
 def build_parser() -> argparse.ArgumentParser:
