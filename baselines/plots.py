@@ -124,12 +124,13 @@ def plot_learning_curves(models: list[str | Path], path: str | Path,
         if heldout is not None:
             gains.setdefault(name, []).append(
                 {t: float(np.mean(g)) for t, g in heldout[str(model)].items()})
-    panels = [("validation return (val mAP points gained - label cost)", agents)]
+    panels = [("validation return", "val mAP points gained - label cost", agents)]
     if heldout is not None:
-        panels.append((f"{heldout_name}: test mAP gain over the seed (points)", gains))
+        panels.append((f"held out ({heldout_name}): test mAP gain", "test mAP points over the "
+                       "seed alone", gains))
     fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), dpi=120,
                              squeeze=False)
-    for ax, (ylabel, curves_of) in zip(axes[0], panels, strict=True):
+    for ax, (title, ylabel, curves_of) in zip(axes[0], panels, strict=True):
         for k, (name, curves) in enumerate(sorted(curves_of.items())):
             steps = sorted(set.intersection(*(set(c) for c in curves)))
             values = np.array([[c[t] for t in steps] for c in curves])
@@ -139,9 +140,9 @@ def plot_learning_curves(models: list[str | Path], path: str | Path,
             ax.fill_between(steps, values.min(0), values.max(0), color=colour, alpha=0.2)
         ax.set_xlabel("env steps")
         ax.set_ylabel(ylabel)
+        ax.set_title(f"{title} (band: lowest to highest seed)", fontsize=9)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    fig.suptitle("learned agents (band: lowest to highest seed)", fontsize=10)
     fig.tight_layout()
     _save(fig, path)
     return {name: len(records) for name, records in agents.items()}
