@@ -45,9 +45,10 @@ def test_every_zoo_model_acts_in_its_env(name, root):
     agent.reset(env)
     for _ in range(5):
         action = agent.predict(obs, info)
-        assert info["action_mask"][action] or action == 0
+        assert action in (0, 1, 2)
+        valid = bool(info["action_mask"][action])  # a model without masks may pick a masked one
         obs, _, terminated, truncated, info = env.step(action)
-        assert not (terminated or truncated)
+        assert info["invalid_action"] == (not valid) and not (terminated or truncated)
 
 
 def test_cli_lists_the_zoo_name_first_and_evaluates_a_zoo_model(root, tmp_path, capsys):
