@@ -269,9 +269,8 @@ def load_agent(path: str | Path, env: gym.Env | None = None,
                deterministic: bool = False) -> SB3Agent:
     """The model saved at ``path`` (``.zip``; its ``.json`` says the algorithm) as a policy
     (sampled or argmax actions, :class:`~baselines.evaluation.SB3Agent`; DQN always argmax,
-    :func:`acts_greedily`). With ``env``, a
-    model trained on other observation or action spaces is refused. ``zoo:NAME`` loads a
-    model of the package's zoo (:mod:`wsl_gym.zoo`)."""
+    :func:`acts_greedily`). With ``env``, a model trained on other observation or action
+    spaces is refused. ``zoo:NAME`` loads a model of the package's zoo (:mod:`wsl_gym.zoo`)."""
     path = Path(zoo.resolve(str(path)))
     if not path.exists():
         raise FileNotFoundError(f"no model at {path}")
@@ -318,6 +317,9 @@ def heldout_gains(model: str | Path, scenario: str | Path, trials: int, window: 
                                 f"the model {model}")
     config = record["config"]
     cls, settings = algorithm(config["algo"]), config["env"]
+    agents = [(steps, SB3Agent(cls.load(path, device="cpu"), name=path.stem,
+                               trained_with=settings, deterministic=acts_greedily(cls)))
+              for steps, path in checkpoints(model)]
     gains: dict[int, list[float]] = {}
     for trial in range(trials):
         env = gym.make(wsl_gym.ENV_IDS[0], scenario=scenario, seed=trial,
@@ -326,9 +328,7 @@ def heldout_gains(model: str | Path, scenario: str | Path, trials: int, window: 
         supervised = paper_policies()["supervised"][0](trial)
         seed_map = run_episode(supervised, env, seed=trial,
                                options={"budget": 0, **supervised.episode_options()})["map_test"]
-        for steps, path in checkpoints(model):
-            agent = SB3Agent(cls.load(path, device="cpu"), name=path.stem, trained_with=settings,
-                             deterministic=acts_greedily(cls))
+        for steps, agent in agents:
             row = run_episode(agent, env, seed=trial,
                               options={"budget": settings["budget"], **agent.episode_options()})
             gains.setdefault(steps, []).append(100 * (row["map_test"] - seed_map))

@@ -35,9 +35,10 @@ def pss_bytes(pid: int) -> int:
     raise RuntimeError(f"no Pss line in /proc/{pid}/smaps_rollup")
 
 
-def one_env(args: argparse.Namespace) -> None:
-    """Runs in a fresh process: peak RSS of a full-action episode (with ``--civ-memory``
-    unbounded: the reference, CIV keeping every stitched image's scoring rows)."""
+def one_env(args: argparse.Namespace) -> int:
+    """Runs in a fresh process: peak RSS (bytes) of a full-action episode; as part
+    ``one-env-unbounded``, of the reference whose CIV keeps every stitched image's scoring
+    rows in memory."""
     import gymnasium as gym
 
     import wsl_gym
@@ -99,8 +100,7 @@ def main() -> None:
                         default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.part in ("one-env", "one-env-unbounded"):
-        peak = one_env(args)
-        print(f"peak {peak}")
+        print(f"peak {one_env(args)}")  # read by the parent below
         return None
     if args.part == "workers":
         return workers(args)
@@ -108,11 +108,13 @@ def main() -> None:
     for part in ("one-env", "one-env-unbounded", "workers"):  # fresh processes: peaks apart
         out = subprocess.run([sys.executable, __file__, *sys.argv[1:], "--part", part],
                              check=True, capture_output=True, text=True).stdout
-        print("\n".join(line for line in out.splitlines() if not line.startswith("peak ")))
-        peaks[part] = [int(line[5:]) for line in out.splitlines() if line.startswith("peak ")]
-        if part == "one-env-unbounded":
-            print(f"one env: peak RSS ratio to the unbounded reference "
-                  f"{peaks['one-env'][0] / peaks[part][0]:.2f}")
+        for line in out.splitlines():
+            if line.startswith("peak "):
+                peaks[part] = int(line.split()[1])
+            else:
+                print(line)
+    print(f"one env: peak RSS ratio to the unbounded reference "
+          f"{peaks['one-env'] / peaks['one-env-unbounded']:.2f}")
 
 
 if __name__ == "__main__":

@@ -271,19 +271,19 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 def _cmd_curves(args: argparse.Namespace) -> int:
     from baselines.plots import plot_learning_curves
 
-    heldout = None
+    heldout, heldout_name = None, None
     if args.heldout is not None:
         from baselines.agents import heldout_gains
         from wsl_gym._progress import progress_bar
         from wsl_gym.envs.assets import resolve_scenario
 
         scenario = resolve_scenario(args.heldout)
-        heldout = {}
+        heldout, heldout_name = {}, Path(str(args.heldout)).name
         with progress_bar(len(args.models), desc="models on the held-out scenario") as bar:
             for model in args.models:
                 heldout[str(model)] = heldout_gains(model, scenario, args.trials, args.window)
                 bar.update()
-    seeds = plot_learning_curves(args.models, args.out, heldout, Path(str(args.heldout)).name)
+    seeds = plot_learning_curves(args.models, args.out, heldout, heldout_name)
     print(f"learning curves of {len(seeds)} agent(s) "
           f"({', '.join(f'{name}: {n} seed(s)' for name, n in sorted(seeds.items()))}) "
           f"written to {args.out}")

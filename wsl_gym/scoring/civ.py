@@ -130,9 +130,9 @@ MEMORY_BYTES = 512 * 2**20
 """Bytes of stitched images' scoring inputs (kernel rows against the seed's centres and
 refinement features: ~1.4 MB an image at M = 1,000) kept in memory; older ones are dropped
 first and rebuilt from the disk cache of stitched RoIs when needed. Each image is scored
-once per episode, so memory only serves later episodes of one process: the bound keeps a
-full-action episode's peak RSS ~1 GB lower than an unbounded store (975 images in a
-300-frame large-shift episode)."""
+once per episode, so memory only serves later episodes of one process: with the bound, a
+300-frame full-action large-shift episode (975 stitched images) peaks at 2.93 GB RSS
+against 3.50 GB unbounded (``benchmarks/memory.py``)."""
 
 
 class _RowsStore:

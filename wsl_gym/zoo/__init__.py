@@ -76,14 +76,15 @@ def add(name: str, models: Sequence[str | Path], folder: Path = ZOO_DIR) -> Path
         raise ValueError(f"zoo name {name!r}: use letters, digits and underscores")
     if not models:
         raise ValueError("no models to pick a zoo model from")
-    scores = {}
+    records, scores = {}, {}
     for model in map(Path, models):
         record_path = model.with_suffix(".json")
         if not model.exists() or not record_path.exists():
             raise FileNotFoundError(f"{model} and its run record {record_path} must both exist")
-        scores[model] = validation_score(json.loads(record_path.read_text()))
+        records[model] = json.loads(record_path.read_text())
+        scores[model] = validation_score(records[model])
     best = max(scores, key=scores.get)  # the first of equals
-    record = json.loads(best.with_suffix(".json").read_text())
+    record = records[best]
     record["zoo"] = {"picked": best.stem, "on": f"validation return, mean of the last "
                      f"{LAST_EVALUATIONS} evaluations",
                      "candidates": {m.stem: round(s, 4) for m, s in scores.items()}}
