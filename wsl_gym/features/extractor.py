@@ -168,6 +168,7 @@ class FeatureExtractor:
         return {
             "config": asdict(self.config),
             "backbone_sha256": self.backbone.weights_sha256,
+            "backbone_batchnorm": "folded",  # features made before the folding differ in bits
             "rpn_sha256": None if self.rpn_weights is None else file_sha256(self.rpn_weights),
         }
 
