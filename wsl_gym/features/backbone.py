@@ -46,7 +46,6 @@ CLASSIFY_SIZE = 224
 class _Conv(nn.Module):
     """Conv with TF "SAME" padding, then BatchNorm (folded into the conv by `freeze`), then
     ReLU6 unless `act` is False."""
-    ReLU6 unless `act` is False."""
 
     def __init__(
         self, c_in: int, c_out: int, k: int, stride: int = 1, groups: int = 1, act: bool = True
