@@ -252,3 +252,20 @@ def test_bad_batches_are_rejected(bb):
 def test_unknown_backbone_names_the_known_ones():
     with pytest.raises(ValueError, match="unknown backbone 'resnet50'; known: efficientnet_lite0"):
         load_backbone("resnet50")
+
+
+def test_folded_batchnorm_is_the_same_map(bb, photos):
+    """`freeze` folds each BatchNorm into its conv; the maps are the unfolded network's
+    (eval mode, same weights) up to float32 rounding."""
+    state = torch.load(bbmod._lite0_weights_path(), map_location="cpu", weights_only=True)
+    unfolded = EfficientNetLite0()
+    unfolded.load_state_dict(bbmod.convert_state_dict(state), strict=True)
+    unfolded.eval()
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in unfolded.modules())
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in bb.modules())
+    x = bb.preprocess([cv2.resize(photos["coffee"], (320, 240))], None)
+    folded, reference = bb.feature_maps(x), unfolded.feature_maps(x)
+    for name, ref in reference.items():
+        scale = float(ref.abs().max())
+        np.testing.assert_allclose(folded[name].numpy(), ref.numpy(), atol=1e-4 * scale,
+                                   err_msg=name)

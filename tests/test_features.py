@@ -13,6 +13,7 @@ from wsl_gym.data.images import ImageError, read_image
 from wsl_gym.features import cache as cache_module
 from wsl_gym.features.cache import CacheError, load_features, prepare_features
 from wsl_gym.features.extractor import ExtractorConfig, FeatureExtractor
+from wsl_gym.features.rpn import top_k_order
 from wsl_gym.features.rpn_training import proposal_recall
 
 
@@ -20,6 +21,15 @@ from wsl_gym.features.rpn_training import proposal_recall
 def extractor() -> FeatureExtractor:
     torch.set_num_threads(2)
     return FeatureExtractor()
+
+
+@pytest.mark.parametrize("k", [1, 7, 50, 99, 100, 150])
+def test_top_k_order_is_the_stable_sorts_prefix(k):
+    rng = np.random.default_rng(k)
+    for values in (rng.normal(size=100), rng.integers(0, 5, 100).astype(np.float32),
+                   np.zeros(100), np.r_[rng.normal(size=99), np.nan]):
+        np.testing.assert_array_equal(top_k_order(values, k),
+                                      np.argsort(-values, kind="stable")[:k])
 
 
 def test_extract_gives_300_sorted_proposals_inside_the_image(extractor, tiny):

@@ -56,7 +56,7 @@ class _Conv(nn.Module):
         pad = k // 2 if stride == 1 else 0
         self.conv = nn.Conv2d(c_in, c_out, k, stride, pad, groups=groups, bias=False)
         self.bn = nn.BatchNorm2d(c_out, **_BN)
-        self.act = nn.ReLU6() if act else nn.Identity()
+        self.act = nn.ReLU6(inplace=True) if act else nn.Identity()
 
     def fold_batchnorm(self) -> None:
         """Fold the BatchNorm (its running statistics, as in eval mode) into the conv's
@@ -94,7 +94,7 @@ class _MBConv(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.project(self.depthwise(self.expand(x)))
-        return x + y if self.residual else y
+        return y.add_(x) if self.residual else y
 
 
 class EfficientNetLite0(nn.Module):
@@ -134,8 +134,8 @@ class EfficientNetLite0(nn.Module):
 
     def freeze(self) -> EfficientNetLite0:
         """No gradients, eval mode, and `train()` no longer leaves eval mode; each BatchNorm
-        is folded into its conv (the same map: 24% less backbone time on a 2-core AVX2
-        CPU, features moved by ~1e-6 of their scale)."""
+        is folded into its conv (the same map up to float32 rounding, one pass fewer over
+        the activations)."""
         self.requires_grad_(False)
         for module in self.modules():
             if isinstance(module, _Conv):

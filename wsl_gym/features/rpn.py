@@ -103,11 +103,23 @@ class RPNHead(nn.Module):
 
     def forward(self, fused: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(N, C, h, w) -> logits (N, h*w*A) and deltas (N, h*w*A, 4), ordered (y, x, a)."""
-        x = F.relu(self.conv(F.relu(self.reduce(fused))))
+        x = F.relu(self.conv(F.relu(self.reduce(fused), inplace=True)), inplace=True)
         n, _, h, w = x.shape
         logits = self.objectness(x).permute(0, 2, 3, 1).reshape(n, -1)
         deltas = self.deltas(x).view(n, -1, 4, h, w).permute(0, 3, 4, 1, 2).reshape(n, -1, 4)
         return logits, deltas
+
+
+def top_k_order(values: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the ``k`` largest values, largest first, equal values in index order:
+    ``np.argsort(-values, kind="stable")[:k]``, without sorting the whole array."""
+    negated = -values
+    if k >= len(values) or not np.isfinite(values).all():
+        return np.argsort(negated, kind="stable")[:k]
+    kth = np.partition(negated, k - 1)[k - 1]
+    below = np.flatnonzero(negated < kth)
+    chosen = np.concatenate([below, np.flatnonzero(negated == kth)[: k - len(below)]])
+    return chosen[np.argsort(negated[chosen], kind="stable")]
 
 
 def proposals(
@@ -116,7 +128,7 @@ def proposals(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Decode one image's outputs into (K, 4) proposals and (K,) objectness probabilities,
     K <= ``post_nms_top_n``, in descending objectness; boxes clipped to the image."""
-    order = np.argsort(-logits, kind="stable")[: config.pre_nms_top_n]
+    order = top_k_order(logits, config.pre_nms_top_n)
     boxes = clip_boxes(decode_deltas(anchors[order], deltas[order]), width, height)
     scores = 1.0 / (1.0 + np.exp(-logits[order].astype(np.float64)))
     keep = ((boxes[:, 2] - boxes[:, 0] + 1) >= config.min_size) & (
