@@ -187,6 +187,8 @@ def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequenc
         atomic_write_json(partial, {"rows": interrupted + fresh})
         bar.update()
 
+    if queue and (jobs > 1 or engine == "ray"):
+        _make_seeds(queue, progress)
     with progress_bar(len(queue), "benchmark", enabled=progress) as bar:
         if queue:
             run = _ray_rows(queue, jobs, address) if engine == "ray" else _pool_rows(queue, jobs)
@@ -197,6 +199,22 @@ def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequenc
     write_results(rows, out, time.perf_counter() - start)
     partial.unlink(missing_ok=True)
     return rows
+
+
+def _make_seeds(queue: list[tuple], progress: bool) -> None:
+    """Fit each (scenario, trial, settings)' seed detector and its kernel rows into their
+    caches here, with every core, before the workers start: in the workers one would
+    compute them on one core while the others wait for its lock."""
+    import gymnasium as gym
+
+    import wsl_gym
+
+    envs = {(job[0], job[3], repr(sorted(job[4].items()))): job for job in queue}
+    with progress_bar(len(envs), "seed detectors", enabled=progress) as bar:
+        for scenario, _, _, trial, settings in envs.values():
+            gym.make(wsl_gym.ENV_IDS[0], scenario=scenario,
+                     **{"seed": trial, **settings}).close()
+            bar.update()
 
 
 def _pool_rows(queue: list[tuple], jobs: int) -> Iterator[dict]:

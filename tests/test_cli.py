@@ -106,3 +106,33 @@ def test_training_env_settings_carry_the_label_cost(tiny_features):
         env.reset(seed=0)
         rewards.append(env.step(1)[1])  # the same query, charged 0 and 0.1
     assert rewards[0] - rewards[1] == pytest.approx(0.1)
+
+
+def test_seed_figures_share_the_envs_caches(tiny_features, tmp_path):
+    """`wsl-gym seed` (and the demo's step 4) fit the seed and its kernel rows into the
+    caches an env reads, with the figures of a seed fitted apart from any cache."""
+    from shutil import copytree
+
+    from wsl_gym.data import load_scenario
+    from wsl_gym.detector.figures import seed_figures
+    from wsl_gym.detector.online import DetectorConfig
+    from wsl_gym.detector.protocol import seed_detector
+    from wsl_gym.envs.assets import load_assets
+    from wsl_gym.features.cache import load_features
+
+    scenario, _ = tiny_features
+    root = copytree(scenario.root, tmp_path / "tiny",
+                    ignore=lambda _, names: [n for n in names if n.startswith("seed-")])
+    run = seed_figures(root, seeds=[1], progress=False)["runs"][0]
+    assert run["fit_seconds"] > 0
+    again = load_assets(root, DetectorConfig(seed=1))
+    assert again.fit_seconds is None  # loaded, not fitted
+    assert all(again.cache.with_name(f"{again.cache.name}.{s}.kernel.npy").exists()
+               for s in ("stream", "val", "test"))
+    loaded = load_scenario(root)
+    direct = seed_detector(loaded, load_features(loaded), DetectorConfig(seed=1))
+    test = direct.bank(load_features(loaded)["test"], loaded.test)
+    assert run["seed_map_test"] == pytest.approx(direct.evaluate(test).map, abs=1e-9)
+    cached = seed_figures(root, seeds=[1], progress=False)
+    assert cached["runs"][0]["fit_seconds"] is None
+    assert cached["runs"][0]["seed_map_test"] == run["seed_map_test"]

@@ -21,6 +21,7 @@ import hashlib
 import json
 import os
 import pickle
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -58,12 +59,14 @@ def resolve_scenario(scenario: str | Path) -> Path:
 @dataclass
 class Assets:
     """A scenario with its loaded features and its fitted seed detector; ``cache`` is the
-    path prefix of the seed's per-split kernel-row caches (:meth:`bank`)."""
+    path prefix of the seed's per-split kernel-row caches (:meth:`bank`);
+    ``fit_seconds`` is the seed's fitting time, None when it was loaded from its cache."""
 
     scenario: Scenario
     features: dict[str, SplitFeatures]
     seed: OnlineDetector
     cache: Path
+    fit_seconds: float | None = None
 
     def bank(self, split: str, device: str = "cpu") -> FrameBank:
         """The seed's :class:`~wsl_gym.detector.bank.FrameBank` of ``split``, its kernel
@@ -85,11 +88,14 @@ def load_assets(scenario: str | Path, config: DetectorConfig) -> Assets:
     key = hashlib.sha256(json.dumps([MODEL_VERSION, asdict(config), manifest], sort_keys=True,
                                     default=str).encode()).hexdigest()[:16]
     path = root / "features" / f"seed-detector-{key}.pkl"
+    fit_seconds = None
     with file_lock(path.with_suffix(".lock")):
         if path.exists():
             with open(path, "rb") as f:
                 detector = pickle.load(f)
         else:
+            start = time.perf_counter()
             detector = seed_detector(loaded, features, config)
+            fit_seconds = time.perf_counter() - start
             atomic_write_bytes(path, pickle.dumps(detector, protocol=pickle.HIGHEST_PROTOCOL))
-    return Assets(loaded, features, detector, path.with_suffix(""))
+    return Assets(loaded, features, detector, path.with_suffix(""), fit_seconds)
