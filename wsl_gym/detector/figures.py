@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from wsl_gym.detector.online import DETECTION_THRESHOLD, DetectorConfig
 from wsl_gym.data import load_scenario
+from wsl_gym.detector.online import DETECTION_THRESHOLD, DetectorConfig
 from wsl_gym.detector.protocol import oracle_detector, stream_report
 from wsl_gym.features.cache import load_features
 
