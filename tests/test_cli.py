@@ -133,6 +133,4 @@ def test_seed_figures_share_the_envs_caches(tiny_features, tmp_path):
     direct = seed_detector(loaded, load_features(loaded), DetectorConfig(seed=1))
     test = direct.bank(load_features(loaded)["test"], loaded.test)
     assert run["seed_map_test"] == pytest.approx(direct.evaluate(test).map, abs=1e-9)
-    cached = seed_figures(root, seeds=[1], progress=False)
-    assert cached["runs"][0]["fit_seconds"] is None
-    assert cached["runs"][0]["seed_map_test"] == run["seed_map_test"]
+    assert again.seed.evaluate(again.bank("test")).map == run["seed_map_test"]
