@@ -2,7 +2,9 @@
 
 Prints images/s of `FeatureExtractor.extract` (backbone + RPN + RoIAlign, batches of 8,
 320 x 240) with 2 torch threads, the ratio to the backbone's feature maps alone measured in
-the same process (the floor), and, when a prepared scenario is given, the cache load time.
+the same process (the floor), the backbone's speed against the same network with its
+BatchNorms left unfolded (the reference), and, when a prepared scenario is given, the
+cache load time.
 
     python benchmarks/extraction_speed.py [SCENARIO_DIR]
 """
@@ -15,6 +17,7 @@ import time
 import numpy as np
 import torch
 
+from wsl_gym.features.backbone import load_backbone
 from wsl_gym.features.extractor import FeatureExtractor
 
 
@@ -38,6 +41,13 @@ def main() -> None:
     print(f"extract: {len(images) / full:.1f} images/s at 320x240 "
           f"({1000 * full / len(images):.1f} ms/image); backbone alone "
           f"{len(images) / floor:.1f} images/s; ratio extract/backbone time {full / floor:.2f}")
+    unfolded = load_backbone(extractor.config.backbone, fold_batchnorm=False)
+    batches = [unfolded.preprocess(images[k:k + 8], None) for k in (0, 8)]
+    reference = best_of(lambda: [unfolded.feature_maps(x) for x in batches])
+    folded = best_of(lambda: [extractor.backbone.feature_maps(x) for x in batches])
+    print(f"backbone with its BatchNorms folded: {len(images) / folded:.1f} images/s; "
+          f"unfolded (reference) {len(images) / reference:.1f} images/s; "
+          f"ratio {reference / folded:.2f}")
     n_large = 1500 + 1500 + 200 + 500
     minutes = n_large * full / len(images) / 60
     print(f"projected prepare of large-shift ({n_large} images): {minutes:.1f} min")

@@ -257,10 +257,7 @@ def test_unknown_backbone_names_the_known_ones():
 def test_folded_batchnorm_is_the_same_map(bb, photos):
     """`freeze` folds each BatchNorm into its conv; the maps are the unfolded network's
     (eval mode, same weights) up to float32 rounding."""
-    state = torch.load(bbmod._lite0_weights_path(), map_location="cpu", weights_only=True)
-    unfolded = EfficientNetLite0()
-    unfolded.load_state_dict(bbmod.convert_state_dict(state), strict=True)
-    unfolded.eval()
+    unfolded = load_backbone("efficientnet_lite0", fold_batchnorm=False)
     assert any(isinstance(m, torch.nn.BatchNorm2d) for m in unfolded.modules())
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in bb.modules())
     x = bb.preprocess([cv2.resize(photos["coffee"], (320, 240))], None)
