@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import shutil
 
 import numpy as np
@@ -136,44 +135,18 @@ def test_interrupted_prepare_resumes_to_the_same_result(extractor, tiny_copy, tm
         np.testing.assert_array_equal(a, b, err_msg=name)
 
 
-@pytest.mark.parametrize("jobs", [1, 2])
-def test_bad_image_is_named_and_earlier_batches_are_kept(extractor, tiny_copy, jobs):
+def test_bad_image_is_named_and_earlier_batches_are_kept(extractor, tiny_copy):
     scenario = load_scenario(tiny_copy)
     bad = scenario.val[12].image_path  # in the second batch of 8
     good = bad.read_bytes()
     bad.write_bytes(good[: len(good) // 2])
     with pytest.raises(ImageError, match=bad.name):
-        prepare_features(scenario, extractor, splits=("val",), progress=False, jobs=jobs)
-    kept = sorted(p.name[:5] for p in (tiny_copy / "features" / "chunks" / "val").glob("*.npz"))
-    # in-process extraction stops at the bad batch; workers may have finished later ones
-    assert kept == ["00000"] if jobs == 1 else kept[0] == "00000" and "00001" not in kept
+        prepare_features(scenario, extractor, splits=("val",), progress=False)
+    kept = list((tiny_copy / "features" / "chunks" / "val").glob("*.npz"))
+    assert [p.name[:5] for p in kept] == ["00000"]
     bad.write_bytes(good)
-    prepare_features(scenario, extractor, splits=("val",), progress=False, jobs=jobs)
+    prepare_features(scenario, extractor, splits=("val",), progress=False)
     assert (tiny_copy / "features" / "val.roi_features.npy").exists()
-
-
-def test_worker_processes_write_the_in_process_cache(extractor, tiny_copy, tmp_path):
-    """``jobs=2`` writes the bits of extraction here with a worker's share of the torch
-    threads (the thread count moves the last bits, as a CPU does)."""
-    reference_root = tmp_path / "reference"
-    shutil.copytree(tiny_copy, reference_root)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(max(1, (os.cpu_count() or 1) // 2))  # a worker's share
-    try:
-        prepare_features(load_scenario(reference_root), extractor, splits=("val",),
-                         progress=False)
-    finally:
-        torch.set_num_threads(threads)
-    prepare_features(load_scenario(tiny_copy), extractor, splits=("val",), progress=False,
-                     jobs=2)
-    for split in ("val",):
-        for name in cache_module.ARRAYS:
-            np.testing.assert_array_equal(
-                np.load(tiny_copy / "features" / f"{split}.{name}.npy"),
-                np.load(reference_root / "features" / f"{split}.{name}.npy"),
-                err_msg=f"{split}.{name}")
-    with pytest.raises(ValueError, match="jobs must be an int >= 1"):
-        prepare_features(load_scenario(tiny_copy), extractor, jobs=0)
 
 
 def test_stale_or_missing_cache_is_refused(tiny_copy, tiny_features, tmp_path):

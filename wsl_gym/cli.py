@@ -67,7 +67,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     atomic_write_png(sheet, contact_sheet(scenario))
     print(f"[2/5] contact sheet written to {sheet}")
     start = time.perf_counter()
-    prepare_features(scenario, jobs=args.jobs)
+    prepare_features(scenario)
     feats = load_features(scenario)
     dim = feats["labeled"].roi_features.shape[-1]
     print(f"[3/5] features ready in {root / 'features'} ({time.perf_counter() - start:.1f} s; "
@@ -155,7 +155,7 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
 
         extractor = FeatureExtractor(device=args.device)
     start = time.perf_counter()
-    root = prepare_features(scenario, extractor, jobs=args.jobs)
+    root = prepare_features(scenario, extractor)
     seconds = time.perf_counter() - start
     start = time.perf_counter()
     feats = load_features(scenario, extractor.fingerprint())
@@ -459,11 +459,7 @@ def build_parser() -> argparse.ArgumentParser:
         "change).",
     )
     p.add_argument("scenario_dir", type=Path, help="scenario directory (VOC layout)")
-    p.add_argument("--threads", type=int, default=jobs_default,
-                   help="torch threads (with --jobs 1)")
-    p.add_argument("--jobs", type=int, default=1,
-                   help="worker processes extracting batches, each with an equal share of "
-                   "the cores (default 1: extract in this process with --threads)")
+    p.add_argument("--threads", type=int, default=jobs_default, help="torch threads")
     p.add_argument("--maskrcnn-weights", type=Path, default=None,
                    help="use torchvision's Mask R-CNN R50-FPN with this COCO state-dict file "
                    "instead of the default extractor (needs the [maskrcnn] extra)")

@@ -22,10 +22,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import multiprocessing
-import os
 import shutil
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -152,86 +149,23 @@ def _save_npy(path: Path, array: np.ndarray) -> None:
 
 def prepare_features(
     scenario: Scenario, extractor: FeatureExtractor | None = None, *, progress: bool = True,
-    splits: tuple[str, ...] = SPLITS, jobs: int = 1,
+    splits: tuple[str, ...] = SPLITS,
 ) -> Path:
     """Compute (or complete) the feature cache of a scenario read from disk; returns its
     folder. Frames whose images cannot be read raise `ImageError` naming the file, after
-    every earlier batch has been saved.
-
-    ``jobs`` > 1 extracts the batches in that many worker processes (forkserver, each
-    with an equal share of the cores' torch threads and its own copy of ``extractor``'s
-    networks): for command lines, since the workers re-import the caller's ``__main__``;
-    the default 1 extracts here, as every path reached from ``gym.make`` does."""
+    every earlier batch has been saved."""
     if scenario.root is None:
         raise ValueError(f"scenario {scenario.name!r} has no root directory to cache into")
-    if not (isinstance(jobs, int) and jobs >= 1):
-        raise ValueError(f"jobs must be an int >= 1 (found {jobs!r})")
     extractor = extractor or FeatureExtractor()
     root = Path(scenario.root) / "features"
-    with file_lock(root / LOCK), _BatchWriter(extractor, jobs) as writer:
-        _prepare(scenario, writer, root, progress, splits)
+    with file_lock(root / LOCK):
+        _prepare(scenario, extractor, root, progress, splits)
     return root
 
 
-class _BatchWriter:
-    """Extracts batches of frames into chunk files, here or over a pool of processes."""
-
-    def __init__(self, extractor: FeatureExtractor, jobs: int) -> None:
-        self.extractor = extractor
-        self.jobs = jobs
-        self.pool: ProcessPoolExecutor | None = None
-
-    def __enter__(self) -> _BatchWriter:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
-
-    def write(self, batches: list[tuple[tuple[Frame, ...], Path]], bar) -> None:
-        """Save each (frames, chunk path) batch; on an error, the batches before it that
-        were started still finish and are saved, then the error is raised."""
-        n_props = self.extractor.num_proposals
-        if self.jobs == 1 or len(batches) <= 1:
-            for frames, path in batches:
-                _save_npz(path, _chunk_arrays(self.extractor, frames, n_props))
-                bar.update(len(frames))
-            return
-        if self.pool is None:
-            threads = max(1, (os.cpu_count() or 1) // self.jobs)
-            self.pool = ProcessPoolExecutor(
-                self.jobs, mp_context=multiprocessing.get_context("forkserver"),
-                initializer=_start_worker, initargs=(self.extractor, threads))
-        futures = {self.pool.submit(_worker_batch, frames, path, n_props): len(frames)
-                   for frames, path in batches}
-        try:
-            for future in as_completed(futures):
-                future.result()
-                bar.update(futures[future])
-        except BaseException:
-            self.pool.shutdown(wait=True, cancel_futures=True)
-            self.pool = None
-            raise
-
-
-_WORKER: dict[str, FeatureExtractor] = {}
-
-
-def _start_worker(extractor: FeatureExtractor, threads: int) -> None:
-    import torch
-
-    torch.set_num_threads(threads)
-    _WORKER["extractor"] = extractor
-
-
-def _worker_batch(frames: tuple[Frame, ...], path: Path, n_props: int) -> None:
-    _save_npz(path, _chunk_arrays(_WORKER["extractor"], frames, n_props))
-
-
-def _prepare(scenario: Scenario, writer: _BatchWriter, root: Path, progress: bool,
+def _prepare(scenario: Scenario, extractor: FeatureExtractor, root: Path, progress: bool,
              splits: tuple[str, ...]) -> None:
     """`prepare_features`' work, run while holding its lock."""
-    extractor = writer.extractor
     fingerprint = _fingerprint(extractor.fingerprint())
     manifest_path = root / "manifest.json"
     manifest = _read_manifest(manifest_path)
@@ -261,9 +195,11 @@ def _prepare(scenario: Scenario, writer: _BatchWriter, root: Path, progress: boo
             stale.unlink()
         with progress_bar(len(frames), f"prepare {scenario.name}/{split}",
                           enabled=progress) as bar:
-            batches = [(frames[k * bs:(k + 1) * bs], path) for k, path in enumerate(wanted)]
-            bar.update(sum(len(chunk) for chunk, path in batches if path.exists()))
-            writer.write([(chunk, path) for chunk, path in batches if not path.exists()], bar)
+            for k, path in enumerate(wanted):
+                chunk = frames[k * bs:(k + 1) * bs]
+                if not path.exists():
+                    _save_npz(path, _chunk_arrays(extractor, chunk, n_props))
+                bar.update(len(chunk))
         _consolidate(root, split, wanted, len(frames), n_props, extractor.feature_dim)
         manifest["splits"][split]["complete"] = True
         atomic_write_json(manifest_path, manifest)
