@@ -187,7 +187,7 @@ def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequenc
         atomic_write_json(partial, {"rows": interrupted + fresh})
         bar.update()
 
-    if queue and (jobs > 1 or engine == "ray"):
+    if queue and (jobs > 1 or engine == "ray") and address is None:  # a cluster's own
         _make_seeds(queue, progress)
     with progress_bar(len(queue), "benchmark", enabled=progress) as bar:
         if queue:
