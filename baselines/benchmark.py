@@ -103,12 +103,18 @@ def policy_name(policy: str) -> str:
     return f"{algo}:{Path(policy).stem}"
 
 
-def _episode(job: tuple) -> dict:
-    """One (scenario, policy, budget, trial) episode in a worker (envs cached per worker)."""
+def _make_env(scenario: str, trial: int, settings: dict, observation: str = "v0"):
+    """The benchmark's env of one (scenario, trial, settings), seeded by the trial."""
     import gymnasium as gym
 
     import wsl_gym
 
+    return gym.make(wsl_gym.ENV_IDS[0], scenario=scenario,
+                    **{"seed": trial, **settings, "observation": observation})
+
+
+def _episode(job: tuple) -> dict:
+    """One (scenario, policy, budget, trial) episode in a worker (envs cached per worker)."""
     scenario, name, budget, trial, settings = job
     observation = settings.get("observation", "v0")
     if is_model(name):  # a model sees what it was trained on
@@ -117,8 +123,7 @@ def _episode(job: tuple) -> dict:
     key = (str(scenario), trial, observation, repr(sorted(settings.items())))
     if key not in _ENVS:
         _ENVS.clear()  # one env at a time: the queue is ordered by trial
-        _ENVS[key] = gym.make(wsl_gym.ENV_IDS[0], scenario=scenario,
-                              **{"seed": trial, **settings, "observation": observation})
+        _ENVS[key] = _make_env(scenario, trial, settings, observation)
     if is_model(name):
         from baselines.agents import load_agent
 
@@ -205,15 +210,10 @@ def _make_seeds(queue: list[tuple], progress: bool) -> None:
     """Fit each (scenario, trial, settings)' seed detector and its kernel rows into their
     caches here, with every core, before the workers start: in the workers one would
     compute them on one core while the others wait for its lock."""
-    import gymnasium as gym
-
-    import wsl_gym
-
     envs = {(job[0], job[3], repr(sorted(job[4].items()))): job for job in queue}
     with progress_bar(len(envs), "seed detectors", enabled=progress) as bar:
         for scenario, _, _, trial, settings in envs.values():
-            gym.make(wsl_gym.ENV_IDS[0], scenario=scenario,
-                     **{"seed": trial, **settings}).close()
+            _make_env(scenario, trial, settings, settings.get("observation", "v0")).close()
             bar.update()
 
 
