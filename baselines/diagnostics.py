@@ -55,7 +55,8 @@ def coverage_table(rows: Sequence[dict], scenarios: dict[str, tuple[Scenario, np
     pooled over seeds) and budget, the mean over trials of the queried frames' coverage
     and where the queries fall, beside the test mAP (×100); then per scenario and budget
     the Spearman correlation over the AL rows of test mAP with each coverage figure (the
-    feature cost negated: lower is better covered). ``scenarios`` maps a row's scenario
+    feature cost negated: lower is better covered; its mean is over the runs that
+    queried). ``scenarios`` maps a row's scenario
     name to the scenario and its stream image features."""
     from scipy.stats import spearmanr
 
@@ -90,15 +91,22 @@ def coverage_table(rows: Sequence[dict], scenarios: dict[str, tuple[Scenario, np
                 runs = [r for r in mine if (agent_group(r["policy"]), r["budget"]) == key]
                 cov = [c for r, c in zip(mine, covered, strict=True)
                        if (agent_group(r["policy"]), r["budget"]) == key]
-                mean = {k: np.mean([c[k] for c in cov]) for k in cov[0]}
+                mean = {k: np.mean([c[k] for c in cov]) for k in ("classes", "sequences")}
                 lines.append(
                     f"| {name} | {policy} | {budget} | "
                     f"{np.mean([r['queries_used'] for r in runs]):.1f} | "
                     f"{mean['classes']:.1f} of {n_classes} | "
-                    f"{mean['sequences']:.1f} of {n_sequences} | {mean['feature_cost']:.2f} | "
+                    f"{mean['sequences']:.1f} of {n_sequences} | {_mean_cost(cov)} | "
                     f"{_query_positions(runs)} | "
                     f"{100 * np.mean([r['map_test'] for r in runs]):.1f} |")
     return "\n".join(lines + corr) + "\n"
+
+
+def _mean_cost(coverage: Sequence[dict[str, float]]) -> str:
+    """The mean feature cost over the runs that queried (a run without queries has
+    none); ``-`` when none did."""
+    costs = [c["feature_cost"] for c in coverage if not np.isnan(c["feature_cost"])]
+    return f"{np.mean(costs):.2f}" if costs else "-"
 
 
 def _query_positions(runs: Sequence[dict]) -> str:

@@ -80,3 +80,16 @@ def test_learned_agents_pool_seeds_and_say_where_their_queries_fall(tiny):
     (km,) = [x for x in cov.splitlines() if x.startswith("| tiny | k-means | 2 |")]
     assert km.endswith("| 0.50, 1.00 | 30.0 |")  # frames 0 and 20: the first and the last
     assert "| tiny | 2 | 1 | - | - | - |" in cov  # the correlation is over the AL rows only
+
+
+def test_feature_cost_is_averaged_over_the_runs_that_queried(tiny):
+    X = np.arange(len(tiny.stream), dtype=float)[:, None]  # frame i at i on a line
+    rows = [_row("dqn:agent_s0", 2, 0, 0.2, queried_frames=[0], queries_used=1),
+            _row("dqn:agent_s1", 2, 0, 0.4, queried_frames=[], queries_used=0),
+            _row("dqn:other_s0", 2, 0, 0.1, queried_frames=[], queries_used=0)]
+    cov = coverage_table(rows, {"tiny": (tiny, X)})
+    (line,) = [x for x in cov.splitlines() if x.startswith("| tiny | dqn:agent | 2 |")]
+    expected = query_coverage(tiny, X, [0])["feature_cost"]  # the one run that queried
+    assert line.split(" | ")[6] == f"{expected:.2f}"
+    (none,) = [x for x in cov.splitlines() if x.startswith("| tiny | dqn:other | 2 |")]
+    assert none.split(" | ")[6] == "-"
