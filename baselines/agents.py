@@ -34,6 +34,7 @@ from stable_baselines3.common.vec_env import (
 import wsl_gym
 from baselines.evaluation import SB3Agent, run_episode, run_record
 from wsl_gym import zoo
+from wsl_gym._fork import main_not_reimported
 from wsl_gym._io import atomic_write_json
 from wsl_gym._progress import progress_bar
 from wsl_gym.envs import PacingShaping, SB3VecEnv, StreamLabelingVectorEnv
@@ -159,8 +160,10 @@ def make_vec_env(scenario: str, settings: dict, n_envs: int, seed: int,
         return VecMonitor(venv)
     threads = threads or max(1, (os.cpu_count() or 1) // n_envs)
     fns = [_make_env(scenario, settings, seed + k, threads, shaping) for k in range(n_envs)]
-    venv = DummyVecEnv(fns) if n_envs == 1 else SubprocVecEnv(fns, start_method="forkserver")
-    return CachedActionMasks(venv)
+    if n_envs == 1:
+        return CachedActionMasks(DummyVecEnv(fns))
+    with main_not_reimported():
+        return CachedActionMasks(SubprocVecEnv(fns, start_method="forkserver"))
 
 
 class _ProgressBar(BaseCallback):

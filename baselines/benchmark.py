@@ -42,6 +42,7 @@ from baselines.policies import (
     UniformRandom,
 )
 from wsl_gym import zoo
+from wsl_gym._fork import main_not_reimported
 from wsl_gym._io import atomic_write_bytes, atomic_write_json
 from wsl_gym._progress import progress_bar
 
@@ -227,7 +228,9 @@ def _pool_rows(queue: list[tuple], jobs: int) -> Iterator[dict]:
     threads = max(1, (os.cpu_count() or 1) // jobs)  # no oversubscription
     with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_set_threads,
                              initargs=(threads,)) as pool:
-        for future in as_completed([pool.submit(_episode, job) for job in queue]):
+        with main_not_reimported():  # the workers start at the first submits
+            futures = [pool.submit(_episode, job) for job in queue]
+        for future in as_completed(futures):
             yield future.result()
 
 

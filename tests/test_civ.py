@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+import threading
+import time
+
 import numpy as np
 import pytest
 from reference import civ_reference
 
+from wsl_gym._io import Claim
 from wsl_gym.data.boxes import box_iou
 from wsl_gym.detector import DetectorConfig, MinibootstrapConfig
 from wsl_gym.detector.bank import Detections
@@ -96,6 +102,41 @@ def test_same_seed_same_result_with_and_without_the_cache(setting, tmp_path):
                                           ).plan(1, frame, dets)
     assert checked.tolist() == [0] and len(trials) == 5
     assert {f"{t.key}.npz" for t in trials} == {p.name for p in tmp_path.iterdir()}
+
+
+def test_processes_sharing_a_cache_extract_each_stitched_image_once(setting, tmp_path):
+    """An image another holder has claimed is not extracted again: it is loaded once the
+    holder has written it; an image whose claimer died (its claim file left, unlocked) is
+    extracted here. The verdicts are those of a validator alone, and no claim file stays."""
+    scenario, _, det, extractor = setting
+    frame, config = scenario.stream[1], CIVConfig(seed=4)
+    dets = _one(frame.boxes[0], frame.labels[0])
+    alone = CrossImageValidator(extractor, scenario.labeled, config, tmp_path / "alone")
+    expected = alone.validate(det, 1, frame, dets)
+    _, trials = alone.plan(1, frame, dets)
+    shared = tmp_path / "shared"
+    other = Claim.take(shared / f"{trials[0].key}.claim")  # being extracted elsewhere
+    assert other is not None and Claim.take(other.path) is None
+    (shared / f"{trials[1].key}.claim").touch()  # its claimer died before writing it
+    civ = CrossImageValidator(extractor, scenario.labeled, config, shared)
+    result = {}
+    worker = threading.Thread(target=lambda: result.update(r=civ.validate(det, 1, frame, dets)))
+    worker.start()
+    others = [shared / f"{t.key}.npz" for t in trials[1:]]
+    deadline = time.monotonic() + 300
+    while not all(p.exists() for p in others) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.3)  # the worker now waits for the claimed image
+    assert worker.is_alive()
+    tmp = shared / "written-elsewhere.tmp"
+    shutil.copy(tmp_path / "alone" / f"{trials[0].key}.npz", tmp)
+    os.replace(tmp, shared / f"{trials[0].key}.npz")
+    other.release(done=True)
+    worker.join(timeout=300)
+    assert civ.extractions == 4
+    np.testing.assert_array_equal(result["r"].successes, expected.successes)
+    np.testing.assert_array_equal(result["r"].consistency, expected.consistency)
+    assert sorted(p.name for p in shared.iterdir()) == sorted(f"{t.key}.npz" for t in trials)
 
 
 def test_batched_trials_match_the_one_at_a_time_reference(setting, tmp_path):

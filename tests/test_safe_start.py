@@ -75,6 +75,17 @@ VECTOR = textwrap.dedent("""\
 """)
 
 
+BENCHMARK = textwrap.dedent("""\
+    import sys
+    from baselines.benchmark import run_benchmark
+    rows = run_benchmark([sys.argv[1]], 1, [2], sys.argv[2], jobs=2, progress=False,
+                         policies=["supervised", "fixed-window"], settings={"retrain_every": 30})
+    print("rows", len(rows))
+""")
+"""The benchmark over 2 worker processes from ``python -``, unguarded: its forkserver workers
+must not re-run the caller's ``__main__`` (``<stdin>``, which is no file)."""
+
+
 class _Run:
     """A started ``python ARGS`` (its stdin the text of ``stdin_text`` when given), its
     output in files (no pipe that fills up while it waits for its test)."""
@@ -107,7 +118,8 @@ def started(tiny_features, tmp_path_factory):
     """This module's subprocesses, started at once (they overlap on the cores; each test
     awaits its own): the unguarded script piped to ``python -`` (no ``__main__`` file) on
     one empty home, the same script saved as a file and run twice at once on another, and
-    the forked vector env on the prepared ``tiny``. (Started instead as the session
+    the forked vector env and the benchmark over 2 workers from ``python -`` on the prepared
+    ``tiny``. (Started instead as the session
     begins, beside the other tests, they made the suite slower: 5 threads on 2 cores.)"""
     tmp = tmp_path_factory.mktemp("safe_start")
     script = tmp / "first_try.py"
@@ -117,8 +129,10 @@ def started(tiny_features, tmp_path_factory):
     runs["pair"] = [_Run(tmp / f"file{k}", [script], runs["home_pair"]) for k in range(2)]
     runs["vector"] = _Run(tmp / "vector", ["-", tiny_features[0].root], tmp, threads=None,
                           stdin_text=VECTOR)
+    runs["benchmark"] = _Run(tmp / "benchmark", ["-", tiny_features[0].root, tmp / "rows"], tmp,
+                             stdin_text=BENCHMARK)
     yield runs
-    for run in (runs["stdin"], *runs["pair"], runs["vector"]):
+    for run in (runs["stdin"], *runs["pair"], runs["vector"], runs["benchmark"]):
         run.kill()
 
 
@@ -144,6 +158,11 @@ def test_two_processes_making_the_same_preset_at_once_share_the_work(started):
 def test_async_vector_env_with_forked_workers_steps_like_a_sync_one(started):
     out = _check(*started["vector"].finish(timeout=300), "make_vec(vectorization_mode='async')")
     assert "same as in-process True" in out, out
+
+
+def test_benchmark_workers_start_from_python_stdin(started):
+    code, out, err = started["benchmark"].finish()
+    assert code == 0 and "rows 2" in out, f"exited {code}:\n{out}\n{err[-3000:]}"
 
 
 def test_render_interrupted_midway_leaves_nothing_to_trust(tmp_path, monkeypatch):

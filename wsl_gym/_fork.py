@@ -1,4 +1,6 @@
-"""Make a process forked from one that already ran torch usable: one intra-op thread.
+"""Processes started from the library, however the caller was started.
+
+A process forked from one that already ran torch is made usable: one intra-op thread.
 
 Gymnasium's ``AsyncVectorEnv`` forks its workers (the default context on Linux) after
 making a dummy env in the parent, so torch has already run OpenMP parallel regions there.
@@ -8,12 +10,18 @@ waits forever in ``gomp_team_barrier_wait_end`` for workers that do not exist. W
 thread every region runs inline, as in torch's own DataLoader workers after a fork. A
 parent with no other thread at the fork (a forkserver) has no team to lose, so its
 children keep torch's thread count.
+
+Spawned and forkserver workers re-run the caller's ``__main__`` script before they work:
+:func:`main_not_reimported` hides it while workers start, for workers whose work is
+importable by module.
 """
 
 from __future__ import annotations
 
 import os
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 _registered = False
@@ -46,3 +54,24 @@ def register() -> None:
     if not _registered:
         os.register_at_fork(before=_before_fork, after_in_child=_after_fork_in_child)
         _registered = True
+
+
+@contextmanager
+def main_not_reimported() -> Iterator[None]:
+    """While processes started in the block (spawn, forkserver) are prepared, the
+    caller's ``__main__`` has no ``__file__`` nor ``__spec__``, so they do not re-run it:
+    a script without an ``if __name__ == "__main__"`` guard would run again in each
+    worker (whose own pool then refuses to start) and ``python -`` fails on its
+    ``<stdin>``, which is no file. The workers' functions must be importable by module
+    (or pickled by value, as SB3's workers are)."""
+    main = sys.modules.get("__main__")
+    if main is None:
+        yield
+        return
+    hidden = {k: main.__dict__[k] for k in ("__file__", "__spec__") if k in main.__dict__}
+    main.__dict__.pop("__file__", None)
+    main.__spec__ = None  # multiprocessing reads it unguarded
+    try:
+        yield
+    finally:
+        main.__dict__.update(hidden)

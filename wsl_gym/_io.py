@@ -87,6 +87,23 @@ def _close_inherited_locks() -> None:
 os.register_at_fork(after_in_child=_close_inherited_locks)
 
 
+def _open_lock(path: Path) -> int:
+    """A descriptor of the lock file ``path`` (created if missing), tracked for forks."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
+    except OSError as error:
+        raise OSError(error.errno, f"cannot open lock file {path} ({error.strerror})") from None
+    _lock_fds.add(fd)
+    return fd
+
+
+def _close_lock(fd: int, owner: int) -> None:
+    if os.getpid() == owner:  # in a child forked inside the block, fd is closed already
+        _lock_fds.discard(fd)
+        os.close(fd)  # the last descriptor of the file closed: the lock is released
+
+
 @contextmanager
 def file_lock(path: str | Path) -> Iterator[Path]:
     """Hold an exclusive ``flock`` on ``path`` (created if missing) for the ``with`` block.
@@ -95,18 +112,48 @@ def file_lock(path: str | Path) -> Iterator[Path]:
     the lock when its holder exits or crashes, so a killed process never leaves it taken.
     The file itself is left in place: deleting a lock file can let a second holder in.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    owner = os.getpid()
-    try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
-    except OSError as error:
-        raise OSError(error.errno, f"cannot open lock file {path} ({error.strerror})") from None
-    _lock_fds.add(fd)
+    path, owner = Path(path), os.getpid()
+    fd = _open_lock(path)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
         yield path
     finally:
-        if os.getpid() == owner:  # in a child forked inside the block, fd is closed already
-            _lock_fds.discard(fd)
-            os.close(fd)  # the last descriptor of the file closed: the lock is released
+        _close_lock(fd, owner)
+
+
+class Claim:
+    """A claim on a piece of work that several processes may want at once (the file a
+    result will be written to): ``Claim.take(path)`` holds an exclusive ``flock`` on
+    ``path`` without waiting, or gives None when another process (or another descriptor
+    of this one) holds it. Whoever takes a claim must look for the result first (it may
+    have been written since) and, once the result is written, ``release(done=True)``
+    deletes the claim file: a process that waited on the deleted file finds the result
+    there. A holder that crashes leaves the file, unlocked, for the next one to take."""
+
+    def __init__(self, path: Path, fd: int) -> None:
+        self.path, self._owner = path, os.getpid()
+        self._fd: int | None = fd
+
+    @classmethod
+    def take(cls, path: str | Path, wait: bool = False) -> Claim | None:
+        """The claim on ``path``; None when it is held elsewhere, unless ``wait``: then
+        it blocks until the holder has let go."""
+        path = Path(path)
+        fd = _open_lock(path)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BaseException as error:
+            _close_lock(fd, os.getpid())
+            if isinstance(error, BlockingIOError):
+                return None
+            raise
+        return cls(path, fd)
+
+    def release(self, done: bool) -> None:
+        """Let go (once); ``done``: the result is written, so the claim file goes too."""
+        if self._fd is None:
+            return
+        if done and os.getpid() == self._owner:
+            self.path.unlink(missing_ok=True)
+        _close_lock(self._fd, self._owner)
+        self._fd = None

@@ -17,9 +17,10 @@ The stitched image depends only on (source frame, pasted pixel box, target image
 position, size), never on the model, so its RoI boxes and features are cached on disk
 under ``cache_dir`` (when given), and their kernel rows against the seed's Nyström centres
 (which every copy and update of that seed keeps) in memory: with the cache warm, a trial
-costs one product with the current model's coefficients. Trial draws come from a
-generator seeded by (``seed``, frame index, detection box, class): the same frame and
-detection give the same trials, with or without the cache.
+costs one product with the current model's coefficients. Processes sharing a disk cache
+claim a stitched image before extracting it, so none redoes one that another is making.
+Trial draws come from a generator seeded by (``seed``, frame index, detection box,
+class): the same frame and detection give the same trials, with or without the cache.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from wsl_gym._io import atomic_write_bytes
+from wsl_gym._io import Claim, atomic_write_bytes
 from wsl_gym.data.boxes import box_iou
 from wsl_gym.data.images import read_image
 from wsl_gym.data.scenario import Frame
@@ -224,11 +225,8 @@ class CrossImageValidator:
         missing = {t.key: t for t in trials if t.key not in rows}
         found = {key: self._load(key) for key in missing}
         todo = [t for key, t in missing.items() if found[key] is None]
-        if todo:
-            results = self.extractor.extract([self._stitch(frame, t) for t in todo])
-            self.extractions += len(todo)
-            for t, r in zip(todo, results, strict=True):
-                found[t.key] = self._save(t.key, r.boxes, r.roi_features.astype(np.float16))
+        found.update(self._extract(frame, todo) if self.cache_dir is None
+                     else self._extract_shared(frame, todo))
         if found:
             feats = np.concatenate([f for _, f in found.values()])
             K = basis.phi(feats, self.extractor.device)
@@ -240,6 +238,65 @@ class CrossImageValidator:
                 self._rows.put(key, rows[key])
                 start = stop
         return {t.key: rows[t.key] for t in trials}
+
+    def _extract(self, frame: Frame, trials: list[Trial]
+                 ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """RoI boxes and features of the stitched images of ``trials``, extracted in one
+        batch and saved to the disk cache (when there is one)."""
+        if not trials:
+            return {}
+        results = self.extractor.extract([self._stitch(frame, t) for t in trials])
+        self.extractions += len(trials)
+        return {t.key: self._save(t.key, r.boxes, r.roi_features.astype(np.float16))
+                for t, r in zip(trials, results, strict=True)}
+
+    def _extract_shared(self, frame: Frame, trials: list[Trial]
+                        ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """:meth:`_extract`, sharing the work with the other processes of this disk cache
+        (a benchmark's SS baseline and SS positives-only episodes of one trial, run side
+        by side, stitch mostly the same images): an image is claimed (:class:`Claim`)
+        before it is extracted, a batch at a time; those claimed elsewhere are loaded once
+        written, waited for when nothing else is left, and extracted here when their
+        claimer died first."""
+        found: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        pending = list(trials)
+        while pending:
+            claimed, rest = [], []
+            share = -(-len(pending) // 2)  # half a round: a process arriving at once takes the rest
+            for t in pending:
+                claim = Claim.take(self._claim_path(t.key)) if len(claimed) < share else None
+                if claim is None:
+                    rest.append(t)
+                elif (cached := self._load(t.key)) is not None:  # written since we looked
+                    claim.release(done=True)
+                    found[t.key] = cached
+                else:
+                    claimed.append((t, claim))
+            if claimed:
+                try:
+                    found.update(self._extract(frame, [t for t, _ in claimed]))
+                finally:
+                    for t, claim in claimed:
+                        claim.release(done=t.key in found)
+            elif rest:  # all of them are being extracted elsewhere: wait for the first
+                t = rest.pop(0)
+                claim = Claim.take(self._claim_path(t.key), wait=True)
+                try:
+                    cached = self._load(t.key)
+                    found[t.key] = cached if cached is not None else self._extract(
+                        frame, [t])[t.key]
+                finally:
+                    claim.release(done=t.key in found)
+            pending = []
+            for t in rest:
+                if (cached := self._load(t.key)) is not None:
+                    found[t.key] = cached
+                else:
+                    pending.append(t)
+        return found
+
+    def _claim_path(self, key: str) -> Path:
+        return self.cache_dir / f"{key}.claim"
 
     def _load(self, key: str) -> tuple[np.ndarray, np.ndarray] | None:
         if self.cache_dir is None:
