@@ -7,6 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import scipy.linalg
+import torch
 from reference import detect_reference
 
 from wsl_gym.data.boxes import box_iou, paired_box_iou
@@ -284,6 +285,29 @@ def test_scores_on_a_device_copy_equal_the_host_products(seeded):
     np.testing.assert_array_equal(det.basis_.phi(X, "cpu"), det.basis_.phi(X))
     with pytest.raises(ValueError, match="device"):
         det.bank(feats["val"], scenario.val, device="nonsense")
+
+
+def test_raw_kernel_rows_times_alpha_are_the_whitened_scores(seeded, stream):
+    """CIV's scores ``K alpha`` equal the banks' ``Phi beta`` up to the float32 rounding of
+    ``Phi``, and the same rows ``Phi = K T^-1`` computed in float64 from the same ``K``
+    agree with ``K alpha`` to float64 rounding; both ways normalise and project alike."""
+    scenario, feats, det = seeded
+    updated = _updated(det, stream, range(0, 30, 2))
+    X = np.concatenate([stream.proposals(i)[1] for i in (0, 5)])
+    basis = updated.basis_
+    K, R = basis.scoring_rows(X, whiten=False)
+    Phi, R_whitened = basis.scoring_rows(X)
+    np.testing.assert_array_equal(R, R_whitened)
+    np.testing.assert_array_equal(R, basis.refine_features(X))
+    np.testing.assert_array_equal(Phi, basis.phi(X))
+    phi64 = torch.linalg.solve_triangular(basis.T, torch.from_numpy(K.astype(np.float64)),
+                                          upper=True, left=False)
+    beta = (basis.T @ torch.from_numpy(updated.alpha_)).numpy()
+    for c in range(updated.alpha_.shape[1]):
+        scores = updated.kernel_scores(K, c)
+        assert scores.dtype == np.float64
+        np.testing.assert_allclose(scores, updated.score_rows(Phi)[:, c], rtol=0, atol=1e-5)
+        np.testing.assert_allclose(scores, phi64.numpy() @ beta[:, c], rtol=0, atol=1e-9)
 
 
 def test_bad_inputs_are_named(seeded, stream, tiny_features):

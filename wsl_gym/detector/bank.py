@@ -81,8 +81,10 @@ class FeatureBasis:
         return len(self.centers)
 
     def normalise(self, X: np.ndarray) -> np.ndarray:
-        """``(X - mean) * scale`` as float32."""
-        return (np.asarray(X, dtype=np.float32) - self.mean) * np.float32(self.scale)
+        """``(X - mean) * scale`` as float32 (a new array: one pass, no temporary)."""
+        out = np.subtract(X, self.mean, dtype=np.float32)
+        out *= np.float32(self.scale)
+        return out
 
     def phi(self, X: np.ndarray, device: torch.device | str = "cpu") -> np.ndarray:
         """Whitened kernel rows ``k(normalise(X), centers) T^{-1}: (n, M)`` float32 of raw
@@ -111,7 +113,28 @@ class FeatureBasis:
 
     def refine_features(self, X: np.ndarray) -> np.ndarray:
         """What the box refiner regresses from: normalised (and projected) ``X``, float32."""
+        return self._project(self.normalise(X))
+
+    def kernel_normalised(self, Xn: np.ndarray, device: torch.device | str = "cpu"
+                          ) -> np.ndarray:
+        """Raw kernel rows ``K = k(Xn, centers): (n, M)`` float32 of normalised ``Xn``: the
+        rows :meth:`phi_normalised` whitens, without the triangular solve. ``K alpha``
+        (in float64) is the score ``Phi beta`` with the same kernel values, a little more
+        precisely (no float32 rounding of ``Phi``)."""
+        out = np.empty((len(Xn), self.n_centers), dtype=np.float32)
+        for start, block in self.kernel.blocks(Xn, self.centers, device):
+            out[start:start + len(block)] = block.cpu().numpy()  # float32 values: exact
+        return out
+
+    def scoring_rows(self, X: np.ndarray, device: torch.device | str = "cpu",
+                     whiten: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """``(phi(X), refine_features(X))``, normalising ``X`` once; with ``whiten``
+        False the raw kernel rows (:meth:`kernel_normalised`) instead of ``phi(X)``."""
         Xn = self.normalise(X)
+        K = self.phi_normalised(Xn, device) if whiten else self.kernel_normalised(Xn, device)
+        return K, self._project(Xn)
+
+    def _project(self, Xn: np.ndarray) -> np.ndarray:
         return Xn if self.projection is None else Xn @ self.projection
 
 
@@ -296,8 +319,7 @@ class FrameBank:
         refine = self._refine if refine is None else refine
         counts = self.counts[todo]
         X = np.concatenate([self.features.proposals(i)[2] for i in todo])
-        K = self.basis.phi(X, self.device)
-        R = self.basis.refine_features(X)
+        K, R = self.basis.scoring_rows(X, self.device)
         offsets = np.concatenate([[0], np.cumsum(counts)])
         for i, lo, hi in zip(todo, offsets[:-1], offsets[1:], strict=True):
             kernel[i, :hi - lo] = K[lo:hi]

@@ -394,6 +394,14 @@ class OnlineDetector:
         self._check_fitted()
         return rows_matmul(np.asarray(phi, dtype=np.float32), self._beta32)
 
+    def kernel_scores(self, K: np.ndarray, label: int) -> np.ndarray:
+        """Scores ``(n,)`` float64 of class ``label`` from raw kernel rows ``K: (n, M)``
+        (:meth:`~wsl_gym.detector.bank.FeatureBasis.kernel_normalised`): ``K alpha``, the
+        whitened rows' ``Phi beta`` without their triangular solve (CIV's stitched images
+        are each scored once, for one class)."""
+        self._check_fitted()
+        return np.asarray(K, dtype=np.float64) @ self.alpha_[:, label]
+
     def refine(self, refine_features: np.ndarray, boxes: np.ndarray, label: int, width: int,
                height: int) -> np.ndarray:
         """Boxes ``(n, 4)`` moved by class ``label``'s regressor and clipped to the image;

@@ -17,7 +17,10 @@ The stitched image depends only on (source frame, pasted pixel box, target image
 position, size), never on the model, so its RoI boxes and features are cached on disk
 under ``cache_dir`` (when given), and their kernel rows against the seed's Nyström centres
 (which every copy and update of that seed keeps) in memory: with the cache warm, a trial
-costs one product with the current model's coefficients. Processes sharing a disk cache
+costs one product with the current model's coefficients. The rows are the raw kernel
+rows ``K``, scored as ``K alpha`` for the trial's class: the whitened rows the banks hold
+(``Phi = K T^-1``, scored as ``Phi beta``) would cost a triangular solve per image, about
+half its scoring time, for the same scores up to float32 rounding. Processes sharing a disk cache
 claim a stitched image before extracting it, so none redoes one that another is making.
 Trial draws come from a generator seeded by (``seed``, frame index, detection box,
 class): the same frame and detection give the same trials, with or without the cache.
@@ -229,8 +232,7 @@ class CrossImageValidator:
                      else self._extract_shared(frame, todo))
         if found:
             feats = np.concatenate([f for _, f in found.values()])
-            K = basis.phi(feats, self.extractor.device)
-            R = basis.refine_features(feats)
+            K, R = basis.scoring_rows(feats, self.extractor.device, whiten=False)
             start = 0
             for key, (boxes, f) in found.items():
                 stop = start + len(f)
@@ -346,7 +348,7 @@ class CrossImageValidator:
         scores: list[list[float]] = [[] for _ in checked]
         for t in trials:
             boxes, K, R = rows[t.key]
-            s = detector.score_rows(K)[:, t.label]
+            s = detector.kernel_scores(K, t.label)
             top = int(np.argmax(s))
             refined = detector.refine(R[top:top + 1], boxes[top:top + 1], t.label,
                                       t.target.width, t.target.height)

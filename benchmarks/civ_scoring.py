@@ -1,0 +1,112 @@
+"""CIV's scoring of stitched images: raw kernel rows scored as ``K alpha`` (what CIV does)
+against the whitened rows the banks hold, ``Phi beta`` (the reference), on the same
+stitched images.
+
+For two models (the seed, and the seed after ``--queries`` stream frames' ground truth, so
+that more detections are confident), CIV plans its trials on ``--frames`` stream frames
+(the first ones; the env's settings: threshold 0, 5 trials of the 5 best detections).
+Every stitched image is extracted once (or read from the scenario's CIV cache) and scored
+both ways. It prints how many trials, detections and frames get the same verdict, the
+largest score difference, and the time per stitched image of each way's rows (one thread,
+the same images, measured in the same run).
+
+    python benchmarks/civ_scoring.py [--scenario large-shift] [--frames 300] [--queries 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from wsl_gym.data.boxes import box_iou
+from wsl_gym.detector import DetectorConfig
+from wsl_gym.detector.online import DETECTION_THRESHOLD
+from wsl_gym.envs.assets import load_assets, resolve_scenario
+from wsl_gym.features.extractor import FeatureExtractor
+from wsl_gym.scoring.civ import CIVConfig, CrossImageValidator
+
+
+def verdicts(det, trials, rows, score, config) -> tuple[np.ndarray, np.ndarray]:
+    """Per trial: success and the top RoI's score, scoring each image with ``score``."""
+    ok, top_scores = [], []
+    for t in trials:
+        boxes, K, R = rows[t.key]
+        s = score(K, t.label)
+        top = int(np.argmax(s))
+        refined = det.refine(R[top:top + 1], boxes[top:top + 1], t.label, t.target.width,
+                             t.target.height)
+        ok.append(s[top] > config.threshold
+                  and box_iou(refined, t.pasted[None])[0, 0] > config.iou)
+        top_scores.append(float(s[top]))
+    return np.array(ok), np.array(top_scores)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--scenario", default="large-shift")
+    parser.add_argument("--frames", type=int, default=300)
+    parser.add_argument("--queries", type=int, default=30)
+    args = parser.parse_args()
+    torch.set_num_threads(1)  # as in a benchmark worker
+    root = resolve_scenario(args.scenario)
+    assets = load_assets(root, DetectorConfig())
+    stream = assets.bank("stream")
+    config = CIVConfig(threshold=DETECTION_THRESHOLD)
+    civ = CrossImageValidator(FeatureExtractor(), assets.scenario.labeled, config,
+                              root / "features" / "civ")
+    civ.memory_bytes = 0  # every image from disk: both ways score the same features
+    later = assets.seed.copy()
+    for i in range(args.queries):
+        later.add(stream.ground_truth(i))
+    later.retrain()
+    totals = {"trials": 0, "same trials": 0, "detections": 0, "same detections": 0,
+              "frames": 0, "same frames": 0}
+    max_diff, seconds, images = 0.0, {"K alpha": 0.0, "Phi beta": 0.0}, 0
+    for name, det in (("seed", assets.seed), (f"after {args.queries} queries", later)):
+        for i in range(args.frames):
+            checked, trials = civ.plan(i, assets.scenario.stream[i], det.predict(stream, i))
+            if not trials:
+                continue
+            civ._scoring_rows(det, assets.scenario.stream[i], trials)  # extract if missing
+            loaded = {t.key: civ._load(t.key) for t in trials}
+            feats = [f for _, f in loaded.values()]
+            basis = det.basis_
+            start = time.perf_counter()
+            raw = [basis.scoring_rows(f, whiten=False) for f in feats]
+            seconds["K alpha"] += time.perf_counter() - start
+            start = time.perf_counter()
+            whitened = [basis.scoring_rows(f) for f in feats]
+            seconds["Phi beta"] += time.perf_counter() - start
+            images += len(feats)
+            ours = {k: (loaded[k][0], *r) for k, r in zip(loaded, raw, strict=True)}
+            ref = {k: (loaded[k][0], *r) for k, r in zip(loaded, whitened, strict=True)}
+            ok, s = verdicts(det, trials, ours, det.kernel_scores, config)
+            ok_ref, s_ref = verdicts(det, trials, ref,
+                                     lambda P, c, d=det: d.score_rows(P)[:, c], config)
+            max_diff = max(max_diff, float(np.abs(s - s_ref).max()))
+            per_detection = [np.array([t.detection == k for t in trials]) for k in
+                             range(len(checked))]
+            passed = [ok[m].sum() >= config.min_successes for m in per_detection]
+            passed_ref = [ok_ref[m].sum() >= config.min_successes for m in per_detection]
+            totals["trials"] += len(trials)
+            totals["same trials"] += int((ok == ok_ref).sum())
+            totals["detections"] += len(passed)
+            totals["same detections"] += int(np.sum(np.equal(passed, passed_ref)))
+            totals["frames"] += 1
+            totals["same frames"] += all(passed) == all(passed_ref)
+        print(f"{name}: {totals['trials']} trials so far")
+    print(f"identical trial verdicts: {totals['same trials']} of {totals['trials']}; "
+          f"detection verdicts: {totals['same detections']} of {totals['detections']}; "
+          f"frame verdicts: {totals['same frames']} of {totals['frames']}; "
+          f"largest |top score difference| {max_diff:.2e}")
+    ms = {k: 1000 * v / images for k, v in seconds.items()}
+    print(f"rows of one stitched image (1 thread, {images} images): K alpha "
+          f"{ms['K alpha']:.1f} ms, Phi beta (reference) {ms['Phi beta']:.1f} ms; "
+          f"ratio {ms['Phi beta'] / ms['K alpha']:.2f}")
+
+
+if __name__ == "__main__":
+    main()
