@@ -19,9 +19,9 @@ under ``cache_dir`` (when given), and their kernel rows against the seed's Nystr
 (which every copy and update of that seed keeps) in memory: with the cache warm, a trial
 costs one product with the current model's coefficients. The rows are the raw kernel
 rows ``K``, scored as ``K alpha`` for the trial's class: the whitened rows the banks hold
-(``Phi = K T^-1``, scored as ``Phi beta``) would cost a triangular solve per image, about
-half its scoring time, for the same scores up to float32 rounding. Processes sharing a disk cache
-claim a stitched image before extracting it, so none redoes one that another is making.
+(``Phi = K T^-1``, scored as ``Phi beta``) would cost a triangular solve per image, ~40%
+of its scoring time, for the same scores up to float32 rounding. Processes sharing a disk
+cache claim a stitched image before extracting it, so none redoes one that another is making.
 Trial draws come from a generator seeded by (``seed``, frame index, detection box,
 class): the same frame and detection give the same trials, with or without the cache.
 """
@@ -257,9 +257,9 @@ class CrossImageValidator:
         """:meth:`_extract`, sharing the work with the other processes of this disk cache
         (a benchmark's SS baseline and SS positives-only episodes of one trial, run side
         by side, stitch mostly the same images): an image is claimed (:class:`Claim`)
-        before it is extracted, a batch at a time; those claimed elsewhere are loaded once
-        written, waited for when nothing else is left, and extracted here when their
-        claimer died first."""
+        before it is extracted, half of those pending per round; those claimed elsewhere
+        are loaded once written, waited for when nothing else is left, and extracted
+        here when their claimer died first."""
         found: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         pending = list(trials)
         while pending:
