@@ -3,8 +3,9 @@
 Prints images/s of `FeatureExtractor.extract` (backbone + RPN + RoIAlign, batches of 8,
 320 x 240) with 2 torch threads, the ratio to the backbone's feature maps alone measured in
 the same process (the floor), the backbone's speed against the same network with its
-BatchNorms left unfolded (the reference), and, when a prepared scenario is given, the
-cache load time.
+BatchNorms left unfolded (the reference), the backbone alone on one whole image and on
+smaller windows with one thread (the least a CIV trial's re-extraction can cost), and, when
+a prepared scenario is given, the cache load time.
 
     python benchmarks/extraction_speed.py [SCENARIO_DIR]
 """
@@ -48,6 +49,15 @@ def main() -> None:
     print(f"backbone with its BatchNorms folded: {len(images) / folded:.1f} images/s; "
           f"unfolded (reference) {len(images) / reference:.1f} images/s; "
           f"ratio {reference / folded:.2f}")
+    torch.set_num_threads(1)  # as in a benchmark worker: CIV's floor per stitched image
+    windows = {}
+    for h, w in ((240, 320), (120, 160), (64, 96)):
+        x = extractor.backbone.preprocess([images[0][:h, :w]], None)
+        with torch.inference_mode():
+            windows[f"{w}x{h}"] = best_of(lambda x=x: extractor.backbone.feature_maps(x))
+    print("backbone alone on one image, 1 thread (a window around a pasted crop would cost "
+          "at least this): " + ", ".join(f"{k} {1000 * v:.1f} ms" for k, v in windows.items()))
+    torch.set_num_threads(2)
     n_large = 1500 + 1500 + 200 + 500
     minutes = n_large * full / len(images) / 60
     print(f"projected prepare of large-shift ({n_large} images): {minutes:.1f} min")
