@@ -21,7 +21,6 @@ import time
 import numpy as np
 import torch
 
-from wsl_gym.data.boxes import box_iou
 from wsl_gym.detector import DetectorConfig
 from wsl_gym.detector.online import DETECTION_THRESHOLD
 from wsl_gym.envs.assets import load_assets, resolve_scenario
@@ -29,18 +28,14 @@ from wsl_gym.features.extractor import FeatureExtractor
 from wsl_gym.scoring.civ import CIVConfig, CrossImageValidator
 
 
-def verdicts(det, trials, rows, score, config) -> tuple[np.ndarray, np.ndarray]:
+def verdicts(civ, det, trials, rows, score) -> tuple[np.ndarray, np.ndarray]:
     """Per trial: success and the top RoI's score, scoring each image with ``score``."""
     ok, top_scores = [], []
     for t in trials:
         boxes, K, R = rows[t.key]
         s = score(K, t.label)
-        top = int(np.argmax(s))
-        refined = det.refine(R[top:top + 1], boxes[top:top + 1], t.label, t.target.width,
-                             t.target.height)
-        ok.append(s[top] > config.threshold
-                  and box_iou(refined, t.pasted[None])[0, 0] > config.iou)
-        top_scores.append(float(s[top]))
+        ok.append(civ.trial_success(det, t, boxes, s, R))
+        top_scores.append(float(s.max()))
     return np.array(ok), np.array(top_scores)
 
 
@@ -83,9 +78,9 @@ def main() -> None:
             images += len(feats)
             ours = {k: (loaded[k][0], *r) for k, r in zip(loaded, raw, strict=True)}
             ref = {k: (loaded[k][0], *r) for k, r in zip(loaded, whitened, strict=True)}
-            ok, s = verdicts(det, trials, ours, det.kernel_scores, config)
-            ok_ref, s_ref = verdicts(det, trials, ref,
-                                     lambda P, c, d=det: d.score_rows(P)[:, c], config)
+            ok, s = verdicts(civ, det, trials, ours, det.kernel_scores)
+            ok_ref, s_ref = verdicts(civ, det, trials, ref,
+                                     lambda P, c, d=det: d.score_rows(P)[:, c])
             max_diff = max(max_diff, float(np.abs(s - s_ref).max()))
             per_detection = [np.array([t.detection == k for t in trials]) for k in
                              range(len(checked))]

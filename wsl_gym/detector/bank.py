@@ -95,17 +95,13 @@ class FeatureBasis:
         """Whitened kernel rows ``Phi = k(Xn, centers) T^{-1}: (n, M)`` float32 of
         normalised ``Xn``: the kernel block in float32, the triangular solve in float64.
 
-        Everything the detector scores or trains on is a ``Phi`` row (scores are
+        Everything the detector trains on and the banks score is a ``Phi`` row (scores are
         ``Phi beta``, the Gram matrix is ``Phi^T Phi``): its rows have norm <= 1, so their
         float32 rounding moves a score by ~1e-6, where the same rounding of the raw kernel
         rows, multiplied by ``alpha = T^{-1} beta`` (entries up to ~20), moved it by
         ~2e-4 (measured on the large-shift val split). ``device``: where the kernel blocks
         and the solve run (e.g. ``"cuda"``); the rows come back as numpy."""
-        out = np.empty((len(Xn), self.n_centers), dtype=np.float32)
-        T = self.T.to(device)
-        for start, block in self.kernel.blocks(Xn, self.centers, device):
-            out[start:start + len(block)] = whiten(block, T).cpu().numpy()
-        return out
+        return self._kernel_rows(Xn, device, self.T.to(device))
 
     def refine_dims(self, n_features: int) -> int:
         """Columns of :meth:`refine_features` for ``n_features``-dim raw features."""
@@ -121,9 +117,16 @@ class FeatureBasis:
         rows :meth:`phi_normalised` whitens, without the triangular solve. ``K alpha``
         (in float64) is the score ``Phi beta`` with the same kernel values, a little more
         precisely (no float32 rounding of ``Phi``)."""
+        return self._kernel_rows(Xn, device, None)
+
+    def _kernel_rows(self, Xn: np.ndarray, device: torch.device | str,
+                     T: torch.Tensor | None) -> np.ndarray:
+        """``k(Xn, centers)`` as float32 numpy, a block at a time, whitened by ``T``
+        unless it is None (the raw rows: float32 values, so the cast is exact)."""
         out = np.empty((len(Xn), self.n_centers), dtype=np.float32)
         for start, block in self.kernel.blocks(Xn, self.centers, device):
-            out[start:start + len(block)] = block.cpu().numpy()  # float32 values: exact
+            out[start:start + len(block)] = (block if T is None else whiten(block, T)
+                                             ).cpu().numpy()
         return out
 
     def scoring_rows(self, X: np.ndarray, device: torch.device | str = "cpu",

@@ -339,6 +339,17 @@ class CrossImageValidator:
                 trials.append(self._plan_trial(frame, k, c, box, target, rng))
         return checked, trials
 
+    def trial_success(self, detector: OnlineDetector, trial: Trial, boxes: np.ndarray,
+                      scores: np.ndarray, refine_features: np.ndarray) -> bool:
+        """Whether ``trial`` succeeds, from its stitched image's RoI ``boxes``, their
+        ``scores`` for the trial's class and their ``refine_features``: the top RoI
+        scores above the threshold and its refined box overlaps the pasted one."""
+        top = int(np.argmax(scores))
+        refined = detector.refine(refine_features[top:top + 1], boxes[top:top + 1],
+                                  trial.label, trial.target.width, trial.target.height)
+        return bool(scores[top] > self.config.threshold
+                    and box_iou(refined, trial.pasted[None])[0, 0] > self.config.iou)
+
     def validate(self, detector: OnlineDetector, frame_index: int, frame: Frame,
                  detections: Detections) -> CIVResult:
         """CIV of ``frame`` (index ``frame_index`` of its split) and its ``detections``."""
@@ -349,11 +360,8 @@ class CrossImageValidator:
         for t in trials:
             boxes, K, R = rows[t.key]
             s = detector.kernel_scores(K, t.label)
-            top = int(np.argmax(s))
-            refined = detector.refine(R[top:top + 1], boxes[top:top + 1], t.label,
-                                      t.target.width, t.target.height)
-            if s[top] > cfg.threshold and box_iou(refined, t.pasted[None])[0, 0] > cfg.iou:
-                scores[t.detection].append(float(s[top]))
+            if self.trial_success(detector, t, boxes, s, R):
+                scores[t.detection].append(float(s.max()))
         successes = np.array([len(v) for v in scores], dtype=np.int64)
         consistency = np.array([np.mean(v) if v else 0.0 for v in scores])
         passed = successes >= cfg.min_successes
