@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import os
+import pickle
 import shutil
 import threading
 import time
@@ -102,6 +104,41 @@ def test_same_seed_same_result_with_and_without_the_cache(setting, tmp_path):
                                           ).plan(1, frame, dets)
     assert checked.tolist() == [0] and len(trials) == 5
     assert {f"{t.key}.npz" for t in trials} == {p.name for p in tmp_path.iterdir()}
+
+
+def test_kernel_rows_kept_on_disk_give_the_same_bits_and_serve_only_their_basis(
+        setting, tmp_path, monkeypatch):
+    scenario, _, det, extractor = setting
+    frame = scenario.stream[1]
+    dets = _one(frame.boxes[0], frame.labels[0])
+    config = CIVConfig(seed=4)
+    a = CrossImageValidator(extractor, scenario.labeled, config, tmp_path).validate(
+        det, 1, frame, dets)
+    keeping = CrossImageValidator(extractor, scenario.labeled, config, tmp_path,
+                                  rows_on_disk=True)
+    np.testing.assert_array_equal(keeping.validate(det, 1, frame, dets).consistency,
+                                  a.consistency)
+    basis = det.basis_
+    assert len(list((tmp_path / f"rows-{basis.fingerprint}").glob("*.npz"))) == 5
+    assert pickle.loads(pickle.dumps(basis)).fingerprint == basis.fingerprint
+
+    def no_rows(*args, **kwargs):
+        raise AssertionError("rows computed although they were on disk")
+
+    monkeypatch.setattr(basis, "scoring_rows", no_rows)
+    reader = CrossImageValidator(extractor, scenario.labeled, config, tmp_path,
+                                 rows_on_disk=True)
+    for detector in (det, det.copy()):  # a copy of the seed shares its basis and its rows
+        c = reader.validate(detector, 1, frame, dets)
+        np.testing.assert_array_equal(c.successes, a.successes)
+        np.testing.assert_array_equal(c.consistency, a.consistency)
+    assert reader.extractions == 0
+    moved = copy.copy(basis)
+    moved.__dict__.pop("fingerprint")
+    moved.centers = basis.centers + np.float32(1e-3)  # other centres: other rows
+    assert moved.fingerprint != basis.fingerprint
+    with pytest.raises(ValueError, match="cache_dir"):
+        CrossImageValidator(extractor, scenario.labeled, config, rows_on_disk=True)
 
 
 def test_processes_sharing_a_cache_extract_each_stitched_image_once(setting, tmp_path):

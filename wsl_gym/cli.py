@@ -211,7 +211,8 @@ def _env_settings(args: argparse.Namespace) -> dict:
     return {"window": args.window, "budget": args.budget, "pseudo_label": args.pseudo_label,
             "cross_validate": not (args.no_civ or args.query_only),
             "allow_pseudo_label": not args.query_only, "observation": args.observation,
-            "label_cost": args.label_cost}
+            "label_cost": args.label_cost,
+            **({"civ_rows_on_disk": True} if args.civ_rows_on_disk else {})}
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -387,6 +388,10 @@ def _add_env_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--label-cost", type=float, default=0.1,
                    help="reward charged per query, in val mAP points (default 0.1; 0: the "
                    "benchmark's own objective, test mAP at a budget, whatever it costs)")
+    p.add_argument("--civ-rows-on-disk", action="store_true",
+                   help="keep CIV's stitched images' kernel rows on disk (same results; a "
+                   "full-action run's later episodes read them instead of computing them; "
+                   "~1.4 MB an image)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -18,6 +18,7 @@ positives and background candidates, box-refinement pairs), made by
 from __future__ import annotations
 
 import functools
+import hashlib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -79,6 +80,17 @@ class FeatureBasis:
     @property
     def n_centers(self) -> int:
         return len(self.centers)
+
+    @functools.cached_property
+    def fingerprint(self) -> str:
+        """16 hex digits naming what the rows of :meth:`scoring_rows` depend on (the
+        normalisation, centres, kernel width and projection): a disk cache of such rows
+        keyed by it serves every copy of this basis, and no other."""
+        h = hashlib.sha256()
+        for a in (self.mean, np.float64(self.scale), self.centers,
+                  np.float64(self.kernel.sigma), self.projection):
+            h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()[:16]
 
     def normalise(self, X: np.ndarray) -> np.ndarray:
         """``(X - mean) * scale`` as float32 (a new array: one pass, no temporary)."""

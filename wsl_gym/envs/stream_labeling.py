@@ -60,7 +60,11 @@ class StreamLabelingConfig:
     is a skip flagged ``info["invalid_action"]``): for AL agents, which would otherwise
     pseudo-label blindly without CIV. ``report_test``: ``False`` skips the test mAP at the
     episode's end (``info`` then has no ``map_test``; ~0.1 s on a 500-frame test split, which
-    training never reads). ``device``: where CIV's feature extractor, the kernel rows and
+    training never reads). ``civ_rows_on_disk``: keep each stitched image's kernel rows
+    on disk beside its RoIs (``features/civ/rows-<basis>/``, ~1.4 MB an image), so later
+    episodes and processes of the same detector seed read them instead of computing them
+    (the same bits; for training full-action agents, whose episodes revisit the same
+    images: the cache grows by GBs). ``device``: where CIV's feature extractor, the kernel rows and
     the detector's products over many frames run (``"cpu"``, or ``"cuda"`` where torch has
     a GPU; results move in the last bits across devices). ``observation``: ``"v0"`` (11
     entries) or ``"v1"`` (those and 7 of class coverage, novelty and pace), what the ids
@@ -80,6 +84,7 @@ class StreamLabelingConfig:
     cross_validate: bool = True
     allow_pseudo_label: bool = True
     report_test: bool = True
+    civ_rows_on_disk: bool = False
     device: str = "cpu"
     observation: Literal["v0", "v1"] = "v0"
     detector: DetectorConfig = field(default_factory=DetectorConfig)
@@ -288,7 +293,7 @@ class StreamLabelingEnv(gym.Env):
             self._made["civ"] = CrossImageValidator(
                 FeatureExtractor(device=self.config.device), self.scenario.labeled,
                 replace(self.config.civ, threshold=self.config.score_threshold),
-                self.scenario.root / "features" / "civ")
+                self.scenario.root / "features" / "civ", self.config.civ_rows_on_disk)
         return self._made["civ"]
 
     # --- episode ----------------------------------------------------------------------

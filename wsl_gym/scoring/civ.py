@@ -17,7 +17,11 @@ The stitched image depends only on (source frame, pasted pixel box, target image
 position, size), never on the model, so its RoI boxes and features are cached on disk
 under ``cache_dir`` (when given), and their kernel rows against the seed's Nyström centres
 (which every copy and update of that seed keeps) in memory: with the cache warm, a trial
-costs one product with the current model's coefficients. The rows are the raw kernel
+costs one product with the current model's coefficients. With ``rows_on_disk`` those rows
+are also kept on disk, under ``cache_dir/rows-<basis fingerprint>/`` (~1.4 MB an image at
+M = 1,000): a later episode or process then reads an image's rows (~1 ms) instead of
+computing them again (~21 ms, one thread), the same bits, for a disk cache that grows by
+GBs over a training run. The rows are the raw kernel
 rows ``K``, scored as ``K alpha`` for the trial's class: the whitened rows the banks hold
 (``Phi = K T^-1``, scored as ``Phi beta``) would cost a triangular solve per image, ~40%
 of its scoring time, for the same scores up to float32 rounding. Processes sharing a disk
@@ -174,11 +178,14 @@ class CrossImageValidator:
     """
 
     def __init__(self, extractor, labeled: Sequence[Frame], config: CIVConfig | None = None,
-                 cache_dir: str | Path | None = None) -> None:
+                 cache_dir: str | Path | None = None, rows_on_disk: bool = False) -> None:
         self.extractor = extractor
         self.labeled = tuple(labeled)
         self.config = config or CIVConfig()
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
+        if rows_on_disk and self.cache_dir is None:
+            raise ValueError("rows_on_disk needs a cache_dir")
+        self.rows_on_disk = rows_on_disk
         self._images: dict[Path, np.ndarray] = {}
         self._rows_basis = None
         self._targets_of: dict[int, list[Frame]] = {}
@@ -225,6 +232,11 @@ class CrossImageValidator:
         if self._rows_basis is not basis:  # every copy and update of a seed shares its basis
             self._rows_basis, self._rows = basis, _RowsStore(self.memory_bytes)
         rows = {t.key: self._rows[t.key] for t in trials if t.key in self._rows}
+        if self.rows_on_disk:
+            for t in trials:
+                if t.key not in rows and (kept := self._load_rows(basis, t.key)) is not None:
+                    rows[t.key] = kept
+                    self._rows.put(t.key, kept)
         missing = {t.key: t for t in trials if t.key not in rows}
         found = {key: self._load(key) for key in missing}
         todo = [t for key, t in missing.items() if found[key] is None]
@@ -238,8 +250,26 @@ class CrossImageValidator:
                 stop = start + len(f)
                 rows[key] = boxes, K[start:stop], R[start:stop]
                 self._rows.put(key, rows[key])
+                if self.rows_on_disk:
+                    self._save_rows(basis, key, rows[key])
                 start = stop
         return {t.key: rows[t.key] for t in trials}
+
+    def _rows_path(self, basis, key: str) -> Path:
+        return self.cache_dir / f"rows-{basis.fingerprint}" / f"{key}.npz"
+
+    def _load_rows(self, basis, key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        path = self._rows_path(basis, key)
+        if not path.exists():
+            return None
+        with np.load(path) as data:
+            return data["boxes"], data["kernel"], data["refine"]
+
+    def _save_rows(self, basis, key: str, rows: tuple[np.ndarray, np.ndarray, np.ndarray]
+                   ) -> None:
+        buf = io.BytesIO()
+        np.savez(buf, boxes=rows[0], kernel=rows[1], refine=rows[2])
+        atomic_write_bytes(self._rows_path(basis, key), buf.getvalue())
 
     def _extract(self, frame: Frame, trials: list[Trial]
                  ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
