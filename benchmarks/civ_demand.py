@@ -10,6 +10,7 @@ What it prints bounds any cache of stitched images: each one costs an extraction
 time (``benchmarks/extraction_speed.py``) and its kernel rows (300 x M float32) after.
 
     python benchmarks/civ_demand.py [--scenario large-shift] [--episodes 6] [--budget 20]
+        [--window 300] [--stream-range 0 1000]
 """
 
 from __future__ import annotations
@@ -32,6 +33,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=6)
     parser.add_argument("--budget", type=int, default=20)
     parser.add_argument("--window", type=int, default=None, help="frames per episode")
+    parser.add_argument("--stream-range", type=int, nargs=2, default=None,
+                        metavar=("START", "STOP"),
+                        help="the stream frames episodes come from (training: 0 1000)")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -48,7 +52,8 @@ def main() -> None:
 
     civ.CrossImageValidator.validate = plan_only
     env = gym.make(wsl_gym.ENV_IDS[0], scenario=args.scenario, window=args.window,
-                   budget=args.budget, report_test=False)
+                   budget=args.budget, report_test=False,
+                   stream_range=tuple(args.stream_range) if args.stream_range else None)
     seen: set[str] = set()
     for episode in range(args.episodes):
         planned.append(set())
