@@ -108,6 +108,24 @@ def test_training_env_settings_carry_the_label_cost(tiny_features):
     assert rewards[0] - rewards[1] == pytest.approx(0.1)
 
 
+def test_civ_rows_on_disk_reaches_the_env_of_train_benchmark_and_evaluate(tiny_features):
+    from wsl_gym.cli import _benchmark_settings, _env_settings
+
+    parser = build_parser()
+    train = parser.parse_args(["train", "--out", "m", "--civ-rows-on-disk"])
+    bench = parser.parse_args(["benchmark", "--window", "30", "--civ-rows-on-disk"])
+    evaluate = parser.parse_args(["evaluate", "--policy", "m.zip", "--civ-rows-on-disk"])
+    assert _env_settings(train)["civ_rows_on_disk"]
+    assert _benchmark_settings(bench) == {"window": 30, "civ_rows_on_disk": True}
+    assert _benchmark_settings(evaluate) == {"civ_rows_on_disk": True}
+    # off by default, and then absent: the run records and rows of earlier runs still match
+    assert "civ_rows_on_disk" not in _env_settings(parser.parse_args(["train", "--out", "m"]))
+    assert _benchmark_settings(parser.parse_args(["benchmark"])) == {}
+    env = gym.make("wsl_gym/StreamLabeling-v0", scenario=tiny_features[0].root,
+                   **_benchmark_settings(bench))
+    assert env.unwrapped.civ.rows_on_disk
+
+
 def test_seed_figures_share_the_envs_caches(tiny_features, tmp_path):
     """`wsl-gym seed` (and the demo's step 4) fit the seed and its kernel rows into the
     caches an env reads, with the figures of a seed fitted apart from any cache."""

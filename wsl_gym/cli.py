@@ -195,7 +195,7 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     policies = None if args.policies is None else [
         name.strip() for name in args.policies.split(",") if name.strip()]
     rows = run_benchmark([scenario], args.trials, budgets, args.out, jobs=args.jobs,
-                         settings=_window_settings(args), policies=policies,
+                         settings=_benchmark_settings(args), policies=policies,
                          engine=args.engine, address=args.address)
     print(table1(rows))
     files = ", ".join(sorted(p.name for p in args.out.iterdir() if p.suffix in (".json", ".csv",
@@ -240,7 +240,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     budgets = _budgets(args.budgets)
     rows = run_benchmark([resolve_scenario(args.scenario)], args.trials, budgets, args.out,
-                         jobs=args.jobs, settings=_window_settings(args),
+                         jobs=args.jobs, settings=_benchmark_settings(args),
                          policies=[str(args.policy)], engine=args.engine,
                          address=args.address)
     print(table1(rows))
@@ -359,6 +359,13 @@ def _add_window_argument(p: argparse.ArgumentParser) -> None:
                    "whole stream)")
 
 
+def _add_civ_rows_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--civ-rows-on-disk", action="store_true",
+                   help="keep CIV's stitched images' kernel rows on disk (same results; later "
+                   "episodes of a detector seed read them instead of computing them; ~1.4 MB "
+                   "an image)")
+
+
 def _add_engine_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--engine", default="process",
                    help="where the episodes run: process (a pool of --jobs processes here, "
@@ -368,9 +375,11 @@ def _add_engine_arguments(p: argparse.ArgumentParser) -> None:
                    "ray://host:10001; default: a local Ray)")
 
 
-def _window_settings(args: argparse.Namespace) -> dict:
-    """The env settings of ``--window`` (none for the whole stream)."""
-    return {} if args.window is None else {"window": args.window}
+def _benchmark_settings(args: argparse.Namespace) -> dict:
+    """The env settings of ``--window`` (none for the whole stream) and
+    ``--civ-rows-on-disk``."""
+    return {**({} if args.window is None else {"window": args.window}),
+            **({"civ_rows_on_disk": True} if args.civ_rows_on_disk else {})}
 
 
 def _add_env_arguments(p: argparse.ArgumentParser) -> None:
@@ -388,10 +397,7 @@ def _add_env_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--label-cost", type=float, default=0.1,
                    help="reward charged per query, in val mAP points (default 0.1; 0: the "
                    "benchmark's own objective, test mAP at a budget, whatever it costs)")
-    p.add_argument("--civ-rows-on-disk", action="store_true",
-                   help="keep CIV's stitched images' kernel rows on disk (same results; a "
-                   "full-action run's later episodes read them instead of computing them; "
-                   "~1.4 MB an image)")
+    _add_civ_rows_argument(p)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -502,6 +508,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policies", default=None,
                    help="comma-separated policy names (default: all of them)")
     _add_window_argument(p)
+    _add_civ_rows_argument(p)
     _add_engine_arguments(p)
     p.set_defaults(func=_cmd_benchmark)
 
@@ -546,6 +553,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("results"), help="benchmark folder")
     p.add_argument("--jobs", type=int, default=jobs_default, help="worker processes")
     _add_window_argument(p)
+    _add_civ_rows_argument(p)
     _add_engine_arguments(p)
     p.set_defaults(func=_cmd_evaluate)
 
