@@ -2,7 +2,8 @@
 
 :func:`compare_table` reads benchmark rows (``results.json``) and, per scenario, ranks the
 paper's AL policies by their mean test mAP over the requested budgets, keeps the best
-``n_heuristics`` and the best stream-based one, and sets every learned agent beside them.
+``n_heuristics`` and the best stream-based one (and the best AL + SS positives-only
+combination, for agents that also pseudo-label), and sets every learned agent beside them.
 Models named ``<name>_s<seed>`` (or ``-s<seed>``) are seeds of one agent: their rows (all
 seeds x trials) are pooled into one line, with the mean training time and env steps of
 their run records (``<model>.json``, :func:`baselines.agents.train`).
@@ -24,6 +25,9 @@ __all__ = ["STREAM_BASED", "compare_table", "confidence_interval"]
 
 STREAM_BASED = ("coin-flip", "fixed-window", "adaptive-window")
 """The AL policies that decide frame by frame (the others read the whole pool)."""
+
+AL_SS = tuple(f"{name}+ss-positives" for name in AL_POLICIES)
+"""The benchmark's AL + SS positives-only combinations (the full-action heuristics)."""
 
 
 def confidence_interval(values: Sequence[float], level: float = 0.95) -> tuple[float, float]:
@@ -56,13 +60,23 @@ def _run_records(models: Sequence[str | Path]) -> dict[str, list[dict]]:
     return out
 
 
+def _full_action(runs: list[dict]) -> bool:
+    """Whether an agent's runs trained with the pseudo-label action and CIV (a full-action
+    agent, set beside the best AL + SS combination too)."""
+    envs = [r.get("config", {}).get("env", {}) for r in runs]
+    return bool(envs) and all(e.get("allow_pseudo_label", True) and e.get("cross_validate", True)
+                              for e in envs)
+
+
 def compare_table(rows: list[dict], budgets: Sequence[int], models: Sequence[str | Path] = (),
                   n_heuristics: int = 3) -> str:
     """Markdown: per scenario with learned rows, the best ``n_heuristics`` AL policies (and
-    the best stream-based one) and each learned agent, test mAP (×100) mean ± 95% CI per
-    budget over all their rows (seeds x trials), with n, training time and env steps; then
-    each learned agent's paired difference to the best stream-based heuristic (row by row
-    against its episode of the same trial, budget: the same window and seed model)."""
+    the best stream-based one, and the best AL + SS positives-only combination when the
+    rows have one) and each learned agent, test mAP (×100) mean ± 95% CI per budget over
+    all their rows (seeds x trials), with n, training time and env steps; then each learned
+    agent's paired difference to the best stream-based heuristic (row by row against its
+    episode of the same trial, budget: the same window and seed model), and a full-action
+    agent's (its run records: pseudo-label action and CIV on) to the best AL + SS one."""
     records = _run_records(models)
     paired = ["", "| scenario | agent | vs | " + " | ".join(f"Δ budget {b}" for b in budgets)
               + " |", "|---|---|---|" + "---|" * len(budgets)]
@@ -83,20 +97,27 @@ def compare_table(rows: list[dict], budgets: Sequence[int], models: Sequence[str
 
         ranked = sorted((n for n in AL_POLICIES if score(n) > -np.inf), key=score, reverse=True)
         stream = [n for n in ranked if n in STREAM_BASED][:1]
-        heuristics = ranked[:n_heuristics] + [n for n in stream if n not in ranked[:n_heuristics]]
+        combined = sorted((n for n in {r["policy"] for r in mine} if n in AL_SS
+                           and score(n) > -np.inf), key=score, reverse=True)[:1]
+        heuristics = (ranked[:n_heuristics] + [n for n in stream if n not in ranked[:n_heuristics]]
+                      + combined)
         learned = sorted({agent_group(r["policy"]) for r in mine if ":" in r["policy"]})
-        ref = {(r["trial"], r["budget"]): r["map_test"] for r in mine
-               if stream and r["policy"] == stream[0]}
-        for name in learned if stream else ():
-            cells = [_cell([r["map_test"] - ref[r["trial"], b] for r in mine
-                            if agent_group(r["policy"]) == name and r["budget"] == b
-                            and (r["trial"], b) in ref]) for b in budgets]
-            paired.append(f"| {scenario} | {name} | {stream[0]} | " + " | ".join(cells) + " |")
+        for name in learned:
+            full = _full_action(records.get(name, []))
+            for ref_name in stream + (combined if full else []):
+                ref = {(r["trial"], r["budget"]): r["map_test"] for r in mine
+                       if r["policy"] == ref_name}
+                cells = [_cell([r["map_test"] - ref[r["trial"], b] for r in mine
+                                if agent_group(r["policy"]) == name and r["budget"] == b
+                                and (r["trial"], b) in ref]) for b in budgets]
+                paired.append(f"| {scenario} | {name} | {ref_name} | " + " | ".join(cells)
+                              + " |")
         for name in heuristics + learned:
             cells = [_cell(values(name, b)) for b in budgets]
             n = "/".join(str(len(values(name, b))) for b in budgets)
-            if name in AL_POLICIES:
-                kind = "stream-based" if name in STREAM_BASED else "pool-based"
+            if name in AL_POLICIES or name in AL_SS:
+                kind = ("AL + SS" if name in AL_SS else
+                        "stream-based" if name in STREAM_BASED else "pool-based")
                 cost = "-", "-"
             else:
                 kind, runs = "learned", records.get(name, [])

@@ -59,3 +59,32 @@ def test_compare_table_ranks_heuristics_and_pools_seeds(tmp_path):
 
 def test_compare_table_is_empty_without_learned_rows():
     assert compare_table([_row("k-means", 10, 0, 0.8)], [10]) == ""
+
+
+def test_full_action_agents_are_also_paired_with_the_best_al_ss_combination(tmp_path):
+    means = {"adaptive-window": 0.75, "adaptive-window+ss-positives": 0.82,
+             "k-means+ss-positives": 0.79}
+    rows = [_row(name, 10, t, m + 0.01 * t) for name, m in means.items() for t in range(3)]
+    envs = {"full": {"allow_pseudo_label": True, "cross_validate": True},
+            "al": {"allow_pseudo_label": False, "cross_validate": False}}
+    models = []
+    for name, env in envs.items():
+        rows += [_row(f"maskable_ppo:{name}_s0", 10, t, 0.8) for t in range(3)]
+        (tmp_path / f"{name}_s0.json").write_text(json.dumps(
+            {"train_seconds": 60.0, "env_steps": 1000,
+             "config": {"algo": "maskable_ppo", "env": env}}))
+        models.append(tmp_path / f"{name}_s0.zip")
+    table = compare_table(rows, [10], models).splitlines()
+    kinds = {line.split(" | ")[1]: line.split(" | ")[2] for line in table[2:6]}
+    assert kinds == {"adaptive-window": "stream-based",
+                     "adaptive-window+ss-positives": "AL + SS",
+                     "maskable_ppo:al": "learned", "maskable_ppo:full": "learned"}
+    paired = [line for line in table if line.count(" | ") == 3 and "Δ" not in line
+              and "---" not in line]
+    vs_aw = confidence_interval([5.0, 4.0, 3.0])
+    vs_ss = confidence_interval([-2.0, -3.0, -4.0])
+    cell = "{:.1f} ± {:.1f}".format
+    assert paired == [
+        f"| w | maskable_ppo:al | adaptive-window | {cell(*vs_aw)} |",
+        f"| w | maskable_ppo:full | adaptive-window | {cell(*vs_aw)} |",
+        f"| w | maskable_ppo:full | adaptive-window+ss-positives | {cell(*vs_ss)} |"]
