@@ -362,7 +362,7 @@ def _add_window_argument(p: argparse.ArgumentParser) -> None:
 def _add_civ_rows_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--civ-rows-on-disk", action="store_true",
                    help="keep CIV's stitched images' kernel rows on disk (same results; later "
-                   "episodes of a detector seed read them instead of computing them; ~1.4 MB "
+                   "episodes of a detector seed read them instead of computing them; ~1.5 MB "
                    "an image)")
 
 

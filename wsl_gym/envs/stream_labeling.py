@@ -61,7 +61,7 @@ class StreamLabelingConfig:
     pseudo-label blindly without CIV. ``report_test``: ``False`` skips the test mAP at the
     episode's end (``info`` then has no ``map_test``; ~0.1 s on a 500-frame test split, which
     training never reads). ``civ_rows_on_disk``: keep each stitched image's kernel rows
-    on disk beside its RoIs (``features/civ/rows-<basis>/``, ~1.4 MB an image), so later
+    on disk beside its RoIs (``features/civ/rows-<basis>/``, ~1.5 MB an image), so later
     episodes and processes of the same detector seed read them instead of computing them
     (the same bits; for training full-action agents, whose episodes revisit the same
     images: the cache grows by GBs). ``device``: where CIV's feature extractor, the kernel rows and

@@ -18,7 +18,7 @@ position, size), never on the model, so its RoI boxes and features are cached on
 under ``cache_dir`` (when given), and their kernel rows against the seed's Nyström centres
 (which every copy and update of that seed keeps) in memory: with the cache warm, a trial
 costs one product with the current model's coefficients. With ``rows_on_disk`` those rows
-are also kept on disk, under ``cache_dir/rows-<basis fingerprint>/`` (~1.4 MB an image at
+are also kept on disk, under ``cache_dir/rows-<basis fingerprint>/`` (~1.5 MB an image at
 M = 1,000): a later episode or process then reads an image's rows (~1 ms) instead of
 computing them again (~21 ms, one thread), the same bits, for a disk cache that grows by
 GBs over a training run. The rows are the raw kernel
@@ -136,7 +136,7 @@ class Trial:
 
 MEMORY_BYTES = 512 * 2**20
 """Bytes of stitched images' scoring inputs (kernel rows against the seed's centres and
-refinement features: ~1.4 MB an image at M = 1,000) kept in memory; older ones are dropped
+refinement features: ~1.5 MB an image at M = 1,000) kept in memory; older ones are dropped
 first and rebuilt from the disk cache of stitched RoIs when needed. Each image is scored
 once per episode, so memory only serves later episodes of one process: with the bound, a
 300-frame full-action large-shift episode (975 stitched images) peaks at 2.93 GB RSS
