@@ -97,8 +97,7 @@ def compare_table(rows: list[dict], budgets: Sequence[int], models: Sequence[str
 
         ranked = sorted((n for n in AL_POLICIES if score(n) > -np.inf), key=score, reverse=True)
         stream = [n for n in ranked if n in STREAM_BASED][:1]
-        combined = sorted((n for n in {r["policy"] for r in mine} if n in AL_SS
-                           and score(n) > -np.inf), key=score, reverse=True)[:1]
+        combined = sorted((n for n in AL_SS if score(n) > -np.inf), key=score, reverse=True)[:1]
         heuristics = (ranked[:n_heuristics] + [n for n in stream if n not in ranked[:n_heuristics]]
                       + combined)
         learned = sorted({agent_group(r["policy"]) for r in mine if ":" in r["policy"]})

@@ -211,8 +211,12 @@ def _env_settings(args: argparse.Namespace) -> dict:
     return {"window": args.window, "budget": args.budget, "pseudo_label": args.pseudo_label,
             "cross_validate": not (args.no_civ or args.query_only),
             "allow_pseudo_label": not args.query_only, "observation": args.observation,
-            "label_cost": args.label_cost,
-            **({"civ_rows_on_disk": True} if args.civ_rows_on_disk else {})}
+            "label_cost": args.label_cost, **_civ_rows_setting(args)}
+
+
+def _civ_rows_setting(args: argparse.Namespace) -> dict:
+    """``--civ-rows-on-disk`` as an env setting; absent when off, so records stay as before."""
+    return {"civ_rows_on_disk": True} if args.civ_rows_on_disk else {}
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -379,7 +383,7 @@ def _benchmark_settings(args: argparse.Namespace) -> dict:
     """The env settings of ``--window`` (none for the whole stream) and
     ``--civ-rows-on-disk``."""
     return {**({} if args.window is None else {"window": args.window}),
-            **({"civ_rows_on_disk": True} if args.civ_rows_on_disk else {})}
+            **_civ_rows_setting(args)}
 
 
 def _add_env_arguments(p: argparse.ArgumentParser) -> None:

@@ -143,6 +143,21 @@ once per episode, so memory only serves later episodes of one process: with the 
 against 3.50 GB unbounded (``benchmarks/memory.py``)."""
 
 
+def _read_arrays(path: Path, names: tuple[str, ...]) -> tuple[np.ndarray, ...] | None:
+    """The arrays ``names`` of the ``.npz`` at ``path``, or None when there is none."""
+    if not path.exists():
+        return None
+    with np.load(path) as data:
+        return tuple(data[name] for name in names)
+
+
+def _write_arrays(path: Path, **arrays: np.ndarray) -> None:
+    """``arrays`` as an ``.npz`` at ``path``, written whole or not at all."""
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
 class _RowsStore:
     """Scoring inputs by stitched image, oldest dropped first past ``limit`` bytes."""
 
@@ -259,17 +274,12 @@ class CrossImageValidator:
         return self.cache_dir / f"rows-{basis.fingerprint}" / f"{key}.npz"
 
     def _load_rows(self, basis, key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        path = self._rows_path(basis, key)
-        if not path.exists():
-            return None
-        with np.load(path) as data:
-            return data["boxes"], data["kernel"], data["refine"]
+        return _read_arrays(self._rows_path(basis, key), ("boxes", "kernel", "refine"))
 
     def _save_rows(self, basis, key: str, rows: tuple[np.ndarray, np.ndarray, np.ndarray]
                    ) -> None:
-        buf = io.BytesIO()
-        np.savez(buf, boxes=rows[0], kernel=rows[1], refine=rows[2])
-        atomic_write_bytes(self._rows_path(basis, key), buf.getvalue())
+        boxes, kernel, refine = rows
+        _write_arrays(self._rows_path(basis, key), boxes=boxes, kernel=kernel, refine=refine)
 
     def _extract(self, frame: Frame, trials: list[Trial]
                  ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -333,18 +343,12 @@ class CrossImageValidator:
     def _load(self, key: str) -> tuple[np.ndarray, np.ndarray] | None:
         if self.cache_dir is None:
             return None
-        path = self.cache_dir / f"{key}.npz"
-        if not path.exists():
-            return None
-        with np.load(path) as data:
-            return data["boxes"], data["features"]
+        return _read_arrays(self.cache_dir / f"{key}.npz", ("boxes", "features"))
 
     def _save(self, key: str, boxes: np.ndarray, feats: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray]:
         if self.cache_dir is not None:
-            buf = io.BytesIO()
-            np.savez(buf, boxes=boxes, features=feats)
-            atomic_write_bytes(self.cache_dir / f"{key}.npz", buf.getvalue())
+            _write_arrays(self.cache_dir / f"{key}.npz", boxes=boxes, features=feats)
         return boxes, feats
 
     def plan(self, frame_index: int, frame: Frame, detections: Detections
