@@ -103,7 +103,7 @@ def test_same_seed_same_result_with_and_without_the_cache(setting, tmp_path):
     checked, trials = CrossImageValidator(extractor, scenario.labeled, CIVConfig(seed=4)
                                           ).plan(1, frame, dets)
     assert checked.tolist() == [0] and len(trials) == 5
-    assert {f"{t.key}.npz" for t in trials} == {p.name for p in tmp_path.iterdir()}
+    assert {f"{t.key}.npys" for t in trials} == {p.name for p in tmp_path.iterdir()}
 
 
 def test_kernel_rows_kept_on_disk_give_the_same_bits_and_serve_only_their_basis(
@@ -119,7 +119,7 @@ def test_kernel_rows_kept_on_disk_give_the_same_bits_and_serve_only_their_basis(
     np.testing.assert_array_equal(keeping.validate(det, 1, frame, dets).consistency,
                                   a.consistency)
     basis = det.basis_
-    assert len(list((tmp_path / f"rows-{basis.fingerprint}").glob("*.npz"))) == 5
+    assert len(list((tmp_path / f"rows-{basis.fingerprint}").glob("*.npys"))) == 5
     assert pickle.loads(pickle.dumps(basis)).fingerprint == basis.fingerprint
 
     def no_rows(*args, **kwargs):
@@ -141,6 +141,21 @@ def test_kernel_rows_kept_on_disk_give_the_same_bits_and_serve_only_their_basis(
         CrossImageValidator(extractor, scenario.labeled, config, rows_on_disk=True)
 
 
+def test_a_damaged_cache_file_is_named_not_read_as_rows(setting, tmp_path):
+    """A cache file cut short or overwritten is an error naming it, never scores from
+    partial arrays."""
+    scenario, _, det, extractor = setting
+    frame, config = scenario.stream[1], CIVConfig(seed=4)
+    dets = _one(frame.boxes[0], frame.labels[0])
+    CrossImageValidator(extractor, scenario.labeled, config, tmp_path).validate(det, 1, frame, dets)
+    _, trials = CrossImageValidator(extractor, scenario.labeled, config).plan(1, frame, dets)
+    damaged = tmp_path / f"{trials[2].key}.npys"
+    damaged.write_bytes(damaged.read_bytes()[:-100])
+    with pytest.raises(ValueError, match=damaged.name):
+        CrossImageValidator(extractor, scenario.labeled, config, tmp_path).validate(
+            det, 1, frame, dets)
+
+
 def test_processes_sharing_a_cache_extract_each_stitched_image_once(setting, tmp_path):
     """An image another holder has claimed is not extracted again: it is loaded once the
     holder has written it; an image whose claimer died (its claim file left, unlocked) is
@@ -159,21 +174,21 @@ def test_processes_sharing_a_cache_extract_each_stitched_image_once(setting, tmp
     result = {}
     worker = threading.Thread(target=lambda: result.update(r=civ.validate(det, 1, frame, dets)))
     worker.start()
-    others = [shared / f"{t.key}.npz" for t in trials[1:]]
+    others = [shared / f"{t.key}.npys" for t in trials[1:]]
     deadline = time.monotonic() + 300
     while not all(p.exists() for p in others) and time.monotonic() < deadline:
         time.sleep(0.05)
     time.sleep(0.3)  # the worker now waits for the claimed image
     assert worker.is_alive()
     tmp = shared / "written-elsewhere.tmp"
-    shutil.copy(tmp_path / "alone" / f"{trials[0].key}.npz", tmp)
-    os.replace(tmp, shared / f"{trials[0].key}.npz")
+    shutil.copy(tmp_path / "alone" / f"{trials[0].key}.npys", tmp)
+    os.replace(tmp, shared / f"{trials[0].key}.npys")
     other.release(done=True)
     worker.join(timeout=300)
     assert civ.extractions == 4
     np.testing.assert_array_equal(result["r"].successes, expected.successes)
     np.testing.assert_array_equal(result["r"].consistency, expected.consistency)
-    assert sorted(p.name for p in shared.iterdir()) == sorted(f"{t.key}.npz" for t in trials)
+    assert sorted(p.name for p in shared.iterdir()) == sorted(f"{t.key}.npys" for t in trials)
 
 
 def test_batched_trials_match_the_one_at_a_time_reference(setting, tmp_path):

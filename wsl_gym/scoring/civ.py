@@ -143,18 +143,31 @@ once per episode, so memory only serves later episodes of one process: with the 
 against 3.50 GB unbounded (``benchmarks/memory.py``)."""
 
 
-def _read_arrays(path: Path, names: tuple[str, ...]) -> tuple[np.ndarray, ...] | None:
-    """The arrays ``names`` of the ``.npz`` at ``path``, or None when there is none."""
-    if not path.exists():
+CACHE_SUFFIX = ".npys"
+"""Suffix of CIV's cache files: a stitched image's RoI boxes and features, and (with
+``rows_on_disk``) its boxes, kernel rows and refinement features, as ``.npy`` records one
+after another (``np.load`` on the open file reads them in turn)."""
+
+
+def _read_arrays(path: Path, count: int) -> tuple[np.ndarray, ...] | None:
+    """The ``count`` arrays :func:`_write_arrays` saved at ``path``, or None when there is
+    no such file."""
+    try:
+        with open(path, "rb") as f:
+            return tuple(np.load(f, allow_pickle=False) for _ in range(count))
+    except FileNotFoundError:
         return None
-    with np.load(path) as data:
-        return tuple(data[name] for name in names)
+    except (ValueError, EOFError) as e:
+        raise ValueError(f"CIV cache file {path} is not {count} arrays ({e}); delete it "
+                         "and it is made again") from None
 
 
-def _write_arrays(path: Path, **arrays: np.ndarray) -> None:
-    """``arrays`` as an ``.npz`` at ``path``, written whole or not at all."""
+def _write_arrays(path: Path, *arrays: np.ndarray) -> None:
+    """``arrays`` one after another as ``.npy`` records in one file at ``path`` (no zip
+    archive: a read costs no CRC), written whole or not at all."""
     buf = io.BytesIO()
-    np.savez(buf, **arrays)
+    for a in arrays:
+        np.save(buf, a, allow_pickle=False)
     atomic_write_bytes(path, buf.getvalue())
 
 
@@ -271,15 +284,14 @@ class CrossImageValidator:
         return {t.key: rows[t.key] for t in trials}
 
     def _rows_path(self, basis, key: str) -> Path:
-        return self.cache_dir / f"rows-{basis.fingerprint}" / f"{key}.npz"
+        return self.cache_dir / f"rows-{basis.fingerprint}" / f"{key}{CACHE_SUFFIX}"
 
     def _load_rows(self, basis, key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        return _read_arrays(self._rows_path(basis, key), ("boxes", "kernel", "refine"))
+        return _read_arrays(self._rows_path(basis, key), 3)
 
     def _save_rows(self, basis, key: str, rows: tuple[np.ndarray, np.ndarray, np.ndarray]
                    ) -> None:
-        boxes, kernel, refine = rows
-        _write_arrays(self._rows_path(basis, key), boxes=boxes, kernel=kernel, refine=refine)
+        _write_arrays(self._rows_path(basis, key), *rows)
 
     def _extract(self, frame: Frame, trials: list[Trial]
                  ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -343,12 +355,12 @@ class CrossImageValidator:
     def _load(self, key: str) -> tuple[np.ndarray, np.ndarray] | None:
         if self.cache_dir is None:
             return None
-        return _read_arrays(self.cache_dir / f"{key}.npz", ("boxes", "features"))
+        return _read_arrays(self.cache_dir / f"{key}{CACHE_SUFFIX}", 2)
 
     def _save(self, key: str, boxes: np.ndarray, feats: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray]:
         if self.cache_dir is not None:
-            _write_arrays(self.cache_dir / f"{key}.npz", boxes=boxes, features=feats)
+            _write_arrays(self.cache_dir / f"{key}{CACHE_SUFFIX}", boxes, feats)
         return boxes, feats
 
     def plan(self, frame_index: int, frame: Frame, detections: Detections
