@@ -19,8 +19,8 @@ under ``cache_dir`` (when given), and their kernel rows against the seed's Nystr
 (which every copy and update of that seed keeps) in memory: with the cache warm, a trial
 costs one product with the current model's coefficients. With ``rows_on_disk`` those rows
 are also kept on disk, under ``cache_dir/rows-<basis fingerprint>/`` (~1.5 MB an image at
-M = 1,000): a later episode or process then reads an image's rows (~1 ms) instead of
-computing them again (~21 ms, one thread), the same bits, for a disk cache that grows by
+M = 1,000): a later episode or process then reads an image's rows (~1 ms,
+``benchmarks/civ_cache_read.py``) instead of computing them again (~21 ms, one thread), the same bits, for a disk cache that grows by
 GBs over a training run. The rows are the raw kernel
 rows ``K``, scored as ``K alpha`` for the trial's class: the whitened rows the banks hold
 (``Phi = K T^-1``, scored as ``Phi beta``) would cost a triangular solve per image, ~40%
