@@ -20,12 +20,13 @@ under ``cache_dir`` (when given), and their kernel rows against the seed's Nystr
 costs one product with the current model's coefficients. With ``rows_on_disk`` those rows
 are also kept on disk, under ``cache_dir/rows-<basis fingerprint>/`` (~1.5 MB an image at
 M = 1,000): a later episode or process then reads an image's rows (~1 ms,
-``benchmarks/civ_cache_read.py``) instead of computing them again (~21 ms, one thread), the same bits, for a disk cache that grows by
-GBs over a training run. The rows are the raw kernel
-rows ``K``, scored as ``K alpha`` for the trial's class: the whitened rows the banks hold
-(``Phi = K T^-1``, scored as ``Phi beta``) would cost a triangular solve per image, ~40%
-of its scoring time, for the same scores up to float32 rounding. Processes sharing a disk
-cache claim a stitched image before extracting it, so none redoes one that another is making.
+``benchmarks/civ_cache_read.py``) instead of computing them again (~21 ms, one thread),
+the same bits, for a disk cache that grows by GBs over a training run. The rows are the
+raw kernel rows ``K``, scored as ``K alpha`` for the trial's class: the whitened rows the
+banks hold (``Phi = K T^-1``, scored as ``Phi beta``) would cost a triangular solve per
+image, ~40% of its scoring time, for the same scores up to float32 rounding. Processes
+sharing a disk cache claim a stitched image before extracting it, so none redoes one that
+another is making.
 Trial draws come from a generator seeded by (``seed``, frame index, detection box,
 class): the same frame and detection give the same trials, with or without the cache.
 """
