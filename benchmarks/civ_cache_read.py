@@ -40,7 +40,7 @@ def main() -> None:
             arrays = [rng.random(shape, dtype=np.float32) for shape in SHAPES]
             _write_arrays(root / f"{k}.npys", *arrays)
             np.savez(root / f"{k}.npz", *arrays)
-        for a, b in zip(read_npz(root / "0.npz"), _read_arrays(root / "0.npys", 3),
+        for a, b in zip(read_npz(root / "0.npz"), _read_arrays(root / "0.npys", len(SHAPES)),
                         strict=True):
             assert np.array_equal(a, b) and a.dtype == b.dtype
         for round_ in range(3):

@@ -1,21 +1,23 @@
-"""What the full-action agents did, from a benchmark's rows: per agent seed and budget, the
+"""What a full-action agent did, from a benchmark's rows: per seed of ``--agent`` and budget, the
 queries spent, pseudo-label actions, frames pseudo-labeled with positives, pseudo-label
 precision and test mAP, beside the AL + SS combination; and, over all the agents' episodes
 of a budget, Spearman's rho between the paired difference to the combination (same trial)
 and the queries spent, and the frames pseudo-labeled.
 
-    python docs/results/full_action_rows.py results/full-WORLD ... > full_action_rows.md
+    python docs/results/full_action_rows.py results/full-WORLD ... [--agent GROUP] > OUT.md
 """
 
 from __future__ import annotations
 
+import argparse
 import json
-import sys
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 from scipy.stats import spearmanr
+
+from baselines.evaluation import agent_group
 
 COMBINATION = "adaptive-window+ss-positives"
 
@@ -31,7 +33,7 @@ def line(scenario: str, name: str, rows: list[dict]) -> str:
             f"{100 * np.mean([r['map_test'] for r in rows]):.1f} |")
 
 
-def main(folders: list[str]) -> None:
+def main(folders: list[str], agent: str) -> None:
     print("| scenario | policy or agent | budget | episodes | queries | pseudo-label actions | "
           "frames pseudo-labeled | pseudo-label precision | test mAP |")
     print("|---|---|---|---|---|---|---|---|---|")
@@ -44,13 +46,13 @@ def main(folders: list[str]) -> None:
             combination = [r for r in of_budget if r["policy"] == COMBINATION]
             by_seed = defaultdict(list)
             for r in of_budget:
-                if r["policy"].startswith("maskable_ppo:"):
+                if agent_group(r["policy"]) == agent:
                     by_seed[r["policy"]].append(r)
             print(line(scenario, COMBINATION, combination))
             for name in sorted(by_seed):
                 print(line(scenario, name, by_seed[name]))
             agents = [r for name in sorted(by_seed) for r in by_seed[name]]
-            print(line(scenario, "all agents", agents))
+            print(line(scenario, f"{agent}, all seeds", agents))
             reference = {r["trial"]: r["map_test"] for r in combination}
             gain = [r["map_test"] - reference[r["trial"]] for r in agents]
             rhos.append((scenario, budget, len(agents),
@@ -65,4 +67,9 @@ def main(folders: list[str]) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("folders", nargs="+", help="benchmark results folders")
+    parser.add_argument("--agent", default="maskable_ppo:mppo_full_b10",
+                        help="the agent (its seeds' group, as compare names it)")
+    args = parser.parse_args()
+    main(args.folders, args.agent)
