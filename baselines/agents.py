@@ -4,7 +4,8 @@
 (windows of the first ``train_share`` of a scenario's stream), evaluates it periodically
 on *validation* streams (windows of the rest, never trained on), keeps checkpoints and
 writes ``<out>.zip`` (the SB3 model) and ``<out>.json`` (the run's config, training time,
-env steps and evaluations). ``load_agent(path, env)`` gives the model back behind the
+env steps and evaluations). A run stopped part-way goes on from its last checkpoint with
+``train(config, out, resume=True)``. ``load_agent(path, env)`` gives the model back behind the
 baseline policies' interface (:class:`~baselines.evaluation.SB3Agent`), so one evaluation
 loop runs both; it refuses a model whose observation or action space differs from the
 env's.
@@ -12,6 +13,8 @@ env's.
 
 from __future__ import annotations
 
+import io
+import json
 import os
 import time
 from dataclasses import asdict, dataclass, field
@@ -20,7 +23,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
-from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.vec_env import (
@@ -35,12 +38,13 @@ import wsl_gym
 from baselines.evaluation import SB3Agent, run_episode, run_record
 from wsl_gym import zoo
 from wsl_gym._fork import main_not_reimported
-from wsl_gym._io import atomic_write_json
+from wsl_gym._io import atomic_write_bytes, atomic_write_json
 from wsl_gym._progress import progress_bar
 from wsl_gym.envs import PacingShaping, SB3VecEnv, StreamLabelingVectorEnv
 
-__all__ = ["ALGORITHMS", "TrainConfig", "algorithm", "checkpoints", "heldout_gains", "load_agent",
-           "make_vec_env", "train"]
+__all__ = ["ALGORITHMS", "RUN_STATE", "ResumableCheckpoints", "TrainConfig", "algorithm",
+           "checkpoint_folder", "checkpoints", "heldout_gains", "load_agent", "make_vec_env",
+           "resume_seed", "train"]
 
 ALGORITHMS = ("ppo", "a2c", "dqn", "maskable_ppo")
 """Names ``--algo`` takes: SB3's PPO, A2C, DQN and sb3-contrib's MaskablePPO."""
@@ -167,15 +171,16 @@ def make_vec_env(scenario: str, settings: dict, n_envs: int, seed: int,
 
 
 class _ProgressBar(BaseCallback):
-    """A tqdm bar over the run's env steps (quiet off-terminal and under CI)."""
+    """A tqdm bar over the run's env steps, from ``done`` (quiet off-terminal and under CI)."""
 
-    def __init__(self, total: int) -> None:
+    def __init__(self, total: int, done: int = 0) -> None:
         super().__init__()
-        self.total = total
+        self.total, self.done = total, done
 
     def _on_training_start(self) -> None:
         self.bar = progress_bar(self.total, "train")
         self.bar.unit = "step"
+        self.bar.update(self.done)
 
     def _on_step(self) -> bool:
         self.bar.update(self.training_env.num_envs)
@@ -194,10 +199,11 @@ def acts_greedily(cls: type) -> bool:
     return issubclass(cls, DQN)
 
 
-def planned_timesteps(model, timesteps: int) -> tuple[int, str]:
-    """The env steps ``model.learn(timesteps)`` runs, and why they differ when they do:
-    SB3 collects whole rollouts, of ``n_steps`` per env (PPO, A2C, MaskablePPO) or
-    ``train_freq`` steps of all envs (DQN; a ``train_freq`` in episodes is not planned)."""
+def planned_timesteps(model, timesteps: int, done: int = 0) -> tuple[int, str]:
+    """The env steps a run of ``timesteps`` ends at when ``model`` has ``done`` of them, and
+    why they differ when they do: SB3 collects whole rollouts, of ``n_steps`` per env (PPO,
+    A2C, MaskablePPO) or ``train_freq`` steps of all envs (DQN; a ``train_freq`` in
+    episodes is not planned)."""
     n_envs = model.get_env().num_envs
     if isinstance(model, OnPolicyAlgorithm):
         per = model.n_steps * n_envs
@@ -208,18 +214,176 @@ def planned_timesteps(model, timesteps: int) -> tuple[int, str]:
                f"at a time")
     else:
         return timesteps, ""
-    return -(-timesteps // per) * per, f"{why} = {per} steps"
+    return done + -(-(timesteps - done) // per) * per, f"{why} = {per} steps"
 
 
-def train(config: TrainConfig, out: str | Path, progress: bool = True) -> dict:
+RUN_STATE = "run.json"
+"""The file of ``<out>_checkpoints/`` that makes a run resumable: its config, its parts (one
+per start or resume) and its checkpoints (steps, seconds of training kept, evaluations)."""
+
+
+def checkpoint_folder(out: str | Path) -> Path:
+    """Where :func:`train` keeps the checkpoints of the model ``out`` (``.zip`` or not)."""
+    out = Path(out).with_suffix("")
+    return out.parent / f"{out.name}_checkpoints"
+
+
+class ResumableCheckpoints(BaseCallback):
+    """Saves a checkpoint into ``folder`` every ``every`` env steps, at the first rollout
+    boundary past each multiple: after SB3's update, so the weights, the step count and the
+    schedules agree, and a resumed run collects its next rollout as the unbroken run would.
+    A checkpoint is ``<name>_<steps>_steps.zip``, an off-policy algorithm's replay buffer
+    (``<name>_replay_buffer_<steps>_steps.pkl``, the latest only) and ``state`` (the
+    :data:`RUN_STATE`) with the checkpoint appended; each is written to a temp file and
+    renamed, the state last, so a run stopped at any moment leaves its last checkpoint whole."""
+
+    def __init__(self, folder: Path, name: str, every: int, state: dict,
+                 evaluation: EvalCallback) -> None:
+        super().__init__()
+        self.folder, self.name, self.every = folder, name, every
+        self.state, self.evaluation = state, evaluation
+        self.part = state["parts"][-1]
+        self.seconds_before = sum(p["seconds"] for p in state["parts"][:-1])
+
+    def _on_training_start(self) -> None:
+        self.started = time.perf_counter()
+        self.next_due = (self.model.num_timesteps // self.every + 1) * self.every
+
+    def _on_rollout_start(self) -> None:
+        if self.model.num_timesteps >= self.next_due:
+            self.next_due = (self.model.num_timesteps // self.every + 1) * self.every
+            self.save()
+
+    def _on_step(self) -> bool:
+        return True
+
+    def save(self, checkpoint: bool = True) -> None:
+        """Write the state at the model's step count, with a checkpoint unless not
+        ``checkpoint`` (the end of a run, whose model is ``<out>.zip``)."""
+        steps = int(self.model.num_timesteps)
+        self.part.update(to_steps=steps, seconds=time.perf_counter() - self.started)
+        if checkpoint:
+            model = io.BytesIO()
+            self.model.save(model)
+            atomic_write_bytes(self.folder / f"{self.name}_{steps}_steps.zip", model.getvalue())
+            buffer = getattr(self.model, "replay_buffer", None)
+            if buffer is not None:
+                pickled = io.BytesIO()
+                self.model.save_replay_buffer(pickled)
+                atomic_write_bytes(self.folder / self._buffer_name(steps), pickled.getvalue())
+            evaluation = self.evaluation
+            self.state["checkpoints"].append({
+                "steps": steps, "seconds": self.seconds_before + self.part["seconds"],
+                "replay_buffer": buffer is not None,
+                "evaluations": [
+                    {"timesteps": int(t), "returns": np.asarray(r).tolist(),
+                     "lengths": np.asarray(n).tolist()}
+                    for t, r, n in zip(evaluation.evaluations_timesteps,
+                                       evaluation.evaluations_results,
+                                       evaluation.evaluations_length, strict=True)]})
+        atomic_write_json(self.folder / RUN_STATE, self.state)
+        if checkpoint:
+            for old in self.folder.glob(self._buffer_name("*")):
+                if old.name != self._buffer_name(steps):
+                    old.unlink(missing_ok=True)
+
+    def _buffer_name(self, steps) -> str:
+        return f"{self.name}_replay_buffer_{steps}_steps.pkl"
+
+
+def _portable(obj):
+    """``obj`` as it comes back from JSON (tuples as lists), for comparing configs."""
+    return json.loads(json.dumps(obj))
+
+
+def _run_state(folder: Path, config: TrainConfig, resume: bool) -> dict:
+    """The state a run of ``config`` starts from: a new one, or with ``resume`` the
+    :data:`RUN_STATE` of ``folder``, which must hold the same settings but
+    ``timesteps``. A new run refuses a folder that holds an earlier run's checkpoints."""
+    path = folder / RUN_STATE
+    found = sorted(folder.glob("*_steps.zip"))
+    fresh = {"config": _portable(asdict(config)), "parts": [], "checkpoints": []}
+    if not resume:
+        if path.exists() or found:
+            raise FileExistsError(
+                f"{folder} holds checkpoints of an earlier run: resume it (--resume) or "
+                f"delete the folder to train from the start")
+        return fresh
+    if not path.exists():
+        if found:
+            raise ValueError(f"{folder} has checkpoints but no {RUN_STATE} (written before "
+                             f"runs could resume): it cannot be resumed")
+        print(f"nothing to resume in {folder}: training from the start", flush=True)
+        return fresh
+    try:
+        state = json.loads(path.read_text())
+        theirs = state["config"]
+    except (ValueError, KeyError) as error:
+        raise ValueError(f"{path} is not a run state ({error})") from error
+    ours = fresh["config"]
+    for key in sorted((set(theirs) | set(ours)) - {"timesteps"}):
+        if theirs.get(key) != ours.get(key):
+            raise ValueError(f"{path}: the run was trained with {key}={theirs.get(key)!r}, "
+                             f"not {ours.get(key)!r}; resume it with its own settings (only "
+                             f"the timesteps may change)")
+    state["config"] = ours
+    if not state["checkpoints"]:
+        print(f"no checkpoint in {folder} yet: training from the start", flush=True)
+        return fresh
+    last = state["checkpoints"][-1]
+    # the steps a part ran after its last checkpoint are lost: drop them from its record
+    state["parts"] = [p for p in state["parts"] if p["from_steps"] < last["steps"]]
+    state["parts"][-1].update(to_steps=last["steps"],
+                              seconds=last["seconds"] - sum(p["seconds"]
+                                                            for p in state["parts"][:-1]))
+    return state
+
+
+def resume_seed(seed: int, steps: int) -> int:
+    """The seed of the part of run ``seed`` that resumes at ``steps`` (its envs' windows
+    and the agent's draws): another stream of episodes than the part before, the same for
+    every resume of that checkpoint."""
+    return int(np.random.SeedSequence([seed, steps]).generate_state(1)[0] >> 1)
+
+
+def _restore_evaluations(evaluation: EvalCallback, checkpoint: dict, n_calls: int) -> None:
+    """Give the evaluation callback the evaluations up to ``checkpoint`` and its place in
+    the schedule, so that it evaluates at the steps the unbroken run would."""
+    for entry in checkpoint["evaluations"]:
+        evaluation.evaluations_timesteps.append(entry["timesteps"])
+        evaluation.evaluations_results.append(entry["returns"])
+        evaluation.evaluations_length.append(entry["lengths"])
+    if checkpoint["evaluations"]:
+        means = [np.mean(e["returns"]) for e in checkpoint["evaluations"]]
+        evaluation.best_mean_reward, evaluation.last_mean_reward = max(means), means[-1]
+    evaluation.n_calls = n_calls
+
+
+def train(config: TrainConfig, out: str | Path, progress: bool = True,
+          resume: bool = False) -> dict:
     """Train ``config`` and write ``<out>.zip``, ``<out>.json`` and ``<out>_checkpoints/``
-    (checkpoints and SB3's ``evaluations.npz``); returns the JSON's content."""
+    (checkpoints, :data:`RUN_STATE` and SB3's ``evaluations.npz``); returns the JSON's
+    content. With ``resume``, a run of the same settings stopped part-way goes on from its
+    last checkpoint to ``config.timesteps`` (which may differ from the first part's); the
+    episodes in flight restart, and the steps after that checkpoint are trained again.
+    The record's ``parts`` list the starts, ``train_seconds`` sums the training kept."""
     out = Path(out).with_suffix("")
     out.parent.mkdir(parents=True, exist_ok=True)
+    folder = checkpoint_folder(out)
+    record = run_record(out)
+    if resume and record.get("config") == _portable(asdict(config)) and (
+            record["env_steps"] >= record["timesteps_planned"]):
+        print(f"{out} is trained to {record['env_steps']} env steps already", flush=True)
+        return record
+    state = _run_state(folder, config, resume)
+    last = state["checkpoints"][-1] if state["checkpoints"] else None
+    done = last["steps"] if last else 0
+    seed = resume_seed(config.seed, done) if last else config.seed
+    state["parts"].append({"from_steps": done, "to_steps": done, "seconds": 0.0, "seed": seed})
     train_range, val_range = stream_split(config.scenario, config.train_share)
     settings = {"seed": 0, "report_test": False, **config.env}  # no test mAP: unread
     envs = make_vec_env(config.scenario, {**settings, "stream_range": train_range},
-                        config.n_envs, config.seed, config.threads, config.pace_shaping)
+                        config.n_envs, seed, config.threads, config.pace_shaping)
     eval_env = make_vec_env(config.scenario, {**settings, "stream_range": val_range}, 1,
                             10_000 + config.seed, config.threads)
     cls = algorithm(config.algo)
@@ -229,29 +393,37 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True) -> dict:
         Eval = EvalCallback
     every = max(1, config.eval_every // config.n_envs)
     evaluation = Eval(eval_env, n_eval_episodes=config.eval_episodes, eval_freq=every,
-                      log_path=str(out) + "_checkpoints", deterministic=acts_greedily(cls),
-                      verbose=0)
-    callbacks = [evaluation, CheckpointCallback(max(1, config.checkpoint_every // config.n_envs),
-                                                str(out) + "_checkpoints", out.name)]
+                      log_path=str(folder), deterministic=acts_greedily(cls), verbose=0)
+    saver = ResumableCheckpoints(folder, out.name, config.checkpoint_every, state, evaluation)
+    callbacks = [evaluation, saver]
     if progress:
-        callbacks.append(_ProgressBar(config.timesteps))
-    model = cls("MlpPolicy", envs, seed=config.seed, verbose=0, device="cpu",
-                **config.hyperparameters)
-    planned, why = planned_timesteps(model, config.timesteps)
+        callbacks.append(_ProgressBar(config.timesteps, done))
+    if last:
+        model = cls.load(folder / f"{out.name}_{done}_steps.zip", env=envs, device="cpu")
+        if last["replay_buffer"]:
+            model.load_replay_buffer(folder / saver._buffer_name(done))
+        model.set_random_seed(seed)
+        _restore_evaluations(evaluation, last, done // config.n_envs)
+        print(f"resuming {out} at {done} env steps (checkpoint of {folder})", flush=True)
+    else:
+        model = cls("MlpPolicy", envs, seed=seed, verbose=0, device="cpu",
+                    **config.hyperparameters)
+    planned, why = planned_timesteps(model, config.timesteps, done)
     if planned != config.timesteps:
         print(f"training {planned} env steps, not {config.timesteps}: {why}", flush=True)
-    start = time.perf_counter()
+    folder.mkdir(parents=True, exist_ok=True)
     threads = torch.get_num_threads()
     if isinstance(envs, CachedActionMasks) and config.n_envs > 1:  # the workers have the
         torch.set_num_threads(1)  # cores; the policy's small products are fast on one
     try:
-        model.learn(config.timesteps, callback=callbacks)
+        model.learn(config.timesteps - done, callback=callbacks, reset_num_timesteps=not last)
     finally:
         torch.set_num_threads(threads)
         envs.close()
         eval_env.close()
-    seconds = time.perf_counter() - start
     model.save(str(out) + ".zip")
+    saver.save(checkpoint=False)
+    seconds = sum(p["seconds"] for p in state["parts"])
     record = {
         "config": asdict(config), "timesteps_planned": planned,
         "train_range": list(train_range),
@@ -263,6 +435,7 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True) -> dict:
         "evaluations": [{"timesteps": int(t), "mean_return": float(np.mean(r))}
                         for t, r in zip(evaluation.evaluations_timesteps,
                                         evaluation.evaluations_results, strict=True)],
+        "parts": state["parts"],
     }
     atomic_write_json(out.with_suffix(".json"), record)
     return record

@@ -4,6 +4,8 @@ sweep is in test_ray.py)."""
 from __future__ import annotations
 
 import json
+import shutil
+from dataclasses import replace
 
 import gymnasium as gym
 import numpy as np
@@ -12,11 +14,14 @@ from stable_baselines3 import PPO
 
 import wsl_gym
 from baselines.agents import (
+    ResumableCheckpoints,
     TrainConfig,
+    checkpoint_folder,
     checkpoints,
     heldout_gains,
     load_agent,
     make_vec_env,
+    resume_seed,
     stream_split,
     train,
 )
@@ -175,3 +180,101 @@ def test_heldout_gains_are_the_benchmarks_gain_over_supervised(model, root, tmp_
     assert main(["curves", "--models", str(copy), "--out", str(out), "--heldout", str(root),
                  "--trials", "1", "--window", "20"]) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _stop_at(steps: int):
+    """A ResumableCheckpoints._on_step that kills the run once it reaches ``steps``."""
+    def on_step(self) -> bool:
+        if self.model.num_timesteps >= steps:
+            raise KeyboardInterrupt
+        return True
+    return on_step
+
+
+def _weights(path) -> list[np.ndarray]:
+    from sb3_contrib import MaskablePPO
+
+    return [t.numpy() for t in MaskablePPO.load(path, device="cpu").policy.state_dict().values()]
+
+
+def test_a_stopped_run_resumes_from_its_checkpoint_on_the_unbroken_runs_schedule(
+        root, tmp_path, monkeypatch):
+    config = TrainConfig(scenario=str(root), timesteps=128, n_envs=1, eval_every=32,
+                         eval_episodes=1, checkpoint_every=64,
+                         hyperparameters={"n_steps": 32, "batch_size": 32, "n_epochs": 1},
+                         env={"window": 20, "budget": 3, "cross_validate": False})
+    whole = train(config, tmp_path / "whole", progress=False)
+    out = tmp_path / "parts"
+    with monkeypatch.context() as m:
+        m.setattr(ResumableCheckpoints, "_on_step", _stop_at(80))
+        with pytest.raises(KeyboardInterrupt):
+            train(config, out, progress=False)
+    assert not out.with_suffix(".zip").exists()
+    # the stopped run's checkpoint is the unbroken run's: same seed, same first 64 steps
+    folder = checkpoint_folder(out)
+    for a, b in zip(_weights(folder / "parts_64_steps.zip"),
+                    _weights(checkpoint_folder(tmp_path / "whole") / "whole_64_steps.zip"),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(config, out, progress=False)
+    with pytest.raises(ValueError, match="budget"):
+        train(replace(config, env={**config.env, "budget": 4}), out, progress=False,
+              resume=True)
+    copy = tmp_path / "copy" / "parts"  # the stopped run, to resume a second time
+    shutil.copytree(folder, checkpoint_folder(copy))
+    record = train(config, out, progress=False, resume=True)
+    assert record["env_steps"] == record["timesteps_planned"] == whole["env_steps"] == 128
+    assert [s for s, _ in checkpoints(out.with_suffix(".zip"))] == [64, 128]
+    # evaluated at the same steps; up to the checkpoint with the same returns
+    assert [e["timesteps"] for e in record["evaluations"]] == [
+        e["timesteps"] for e in whole["evaluations"]] == [32, 64, 96, 128]
+    assert record["evaluations"][:2] == whole["evaluations"][:2]
+    parts = record["parts"]
+    assert [(p["from_steps"], p["to_steps"], p["seed"]) for p in parts] == [
+        (0, 64, 0), (64, 128, resume_seed(0, 64))]
+    assert record["train_seconds"] == pytest.approx(sum(p["seconds"] for p in parts))
+    # a resume is deterministic: the same checkpoint gives the same model
+    again = train(config, copy, progress=False, resume=True)
+    assert again["evaluations"] == record["evaluations"]
+    for a, b in zip(_weights(out.with_suffix(".zip")), _weights(copy.with_suffix(".zip")),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_resume_restores_dqns_replay_buffer_and_keeps_the_latest_only(root, tmp_path,
+                                                                       monkeypatch):
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.save_util import load_from_pkl
+
+    config = TrainConfig(algo="dqn", scenario=str(root), timesteps=160, n_envs=1,
+                         eval_every=1000, eval_episodes=1, checkpoint_every=64,
+                         hyperparameters={"learning_starts": 16},
+                         env={"window": 20, "budget": 3, "cross_validate": False})
+    out = tmp_path / "dqn"
+    with monkeypatch.context() as m:
+        m.setattr(ResumableCheckpoints, "_on_step", _stop_at(100))
+        with pytest.raises(KeyboardInterrupt):
+            train(config, out, progress=False)
+    folder = checkpoint_folder(out)
+    assert [p.name for p in folder.glob("*.pkl")] == ["dqn_replay_buffer_64_steps.pkl"]
+    record = train(config, out, progress=False, resume=True)
+    assert record["env_steps"] == 160
+    assert [p.name for p in folder.glob("*.pkl")] == ["dqn_replay_buffer_128_steps.pkl"]
+    # the buffer at 128 steps holds all 128 transitions: the first part's came back
+    assert load_from_pkl(folder / "dqn_replay_buffer_128_steps.pkl").pos == 128
+    assert DQN.load(folder / "dqn_128_steps.zip", device="cpu").num_timesteps == 128
+
+
+def test_cli_resume_of_a_finished_run_trains_nothing(model, root, tmp_path, capsys):
+    args = ["train", "--algo", "maskable_ppo", "--scenario", str(root), "--timesteps", "192",
+            "--n-envs", "1", "--eval-every", "128", "--eval-episodes", "1",
+            "--hyperparameters", json.dumps(HYPER), *MODEL_ENV, "--resume"]
+    before = model.read_bytes()
+    assert main([*args, "--out", str(model.with_suffix(""))]) == 0
+    assert "trained to 192 env steps already" in capsys.readouterr().out
+    assert model.read_bytes() == before
+    (tmp_path / "old_checkpoints").mkdir()  # checkpoints of a version that could not resume
+    (tmp_path / "old_checkpoints" / "old_64_steps.zip").write_bytes(before)
+    assert main([*args, "--out", str(tmp_path / "old")]) == 2
+    assert "old_checkpoints has checkpoints but no run.json" in capsys.readouterr().err

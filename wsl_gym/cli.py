@@ -230,7 +230,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                          eval_every=args.eval_every, eval_episodes=args.eval_episodes,
                          pace_shaping=args.pace_shaping, hyperparameters=hyper,
                          threads=args.threads)
-    record = train(config, args.out)
+    record = train(config, args.out, resume=args.resume)
     last = record["evaluations"][-1]["mean_return"] if record["evaluations"] else float("nan")
     print(f"{args.algo}: {record['env_steps']} env steps in {record['train_seconds']:.0f} s; "
           f"last validation return {last:.2f}; model {args.out.with_suffix('.zip')}, "
@@ -521,7 +521,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="train an SB3 selection policy on a scenario's training streams",
         description="Train PPO, A2C, DQN or MaskablePPO on windows of the first two thirds "
         "of the scenario's stream, evaluating on windows of the last third; write "
-        "OUT.zip (the model), OUT.json (the run) and OUT_checkpoints/.",
+        "OUT.zip (the model), OUT.json (the run) and OUT_checkpoints/ (a checkpoint every "
+        "10,000 env steps, from which --resume goes on with a stopped run).",
     )
     p.add_argument("--algo", default="maskable_ppo", help=ALGO_HELP)
     p.add_argument("--scenario", default="large-shift", help="preset name or scenario dir")
@@ -538,6 +539,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pace-shaping", type=float, default=0.0,
                    help="weight of the pacing reward shaping on the training envs (0: none; "
                    "the episode return is unchanged, wsl_gym.envs.PacingShaping)")
+    p.add_argument("--resume", action="store_true",
+                   help="go on with OUT's run from its last checkpoint (the same settings; "
+                   "--timesteps may grow); nothing to resume: train from the start; trained "
+                   "to --timesteps already: do nothing")
     _add_env_arguments(p)
     p.set_defaults(func=_cmd_train)
 
