@@ -38,13 +38,13 @@ import wsl_gym
 from baselines.evaluation import SB3Agent, run_episode, run_record
 from wsl_gym import zoo
 from wsl_gym._fork import main_not_reimported
-from wsl_gym._io import atomic_write_bytes, atomic_write_json
+from wsl_gym._io import Claim, atomic_write_bytes, atomic_write_json
 from wsl_gym._progress import progress_bar
 from wsl_gym.envs import PacingShaping, SB3VecEnv, StreamLabelingVectorEnv
 
-__all__ = ["ALGORITHMS", "RUN_STATE", "ResumableCheckpoints", "TrainConfig", "algorithm",
-           "checkpoint_folder", "checkpoints", "heldout_gains", "load_agent", "make_vec_env",
-           "resume_seed", "train"]
+__all__ = ["ALGORITHMS", "RUN_STATE", "TRAINING_LOCK", "ResumableCheckpoints", "TrainConfig",
+           "algorithm", "checkpoint_folder", "checkpoints", "heldout_gains", "load_agent",
+           "make_vec_env", "resume_seed", "train"]
 
 ALGORITHMS = ("ppo", "a2c", "dqn", "maskable_ppo")
 """Names ``--algo`` takes: SB3's PPO, A2C, DQN and sb3-contrib's MaskablePPO."""
@@ -222,6 +222,11 @@ RUN_STATE = "run.json"
 per start or resume) and its checkpoints (steps, seconds of training kept, evaluations)."""
 
 
+TRAINING_LOCK = ".training.lock"
+"""The file of ``<out>_checkpoints/`` that a training run of ``out`` holds locked: a second
+process that would train the same ``out`` is refused, not let in to mix checkpoints."""
+
+
 def checkpoint_folder(out: str | Path) -> Path:
     """Where :func:`train` keeps the checkpoints of the model ``out`` (``.zip`` or not)."""
     out = Path(out).with_suffix("")
@@ -366,7 +371,8 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True,
     content. With ``resume``, a run of the same settings stopped part-way goes on from its
     last checkpoint to ``config.timesteps`` (which may differ from the first part's); the
     episodes in flight restart, and the steps after that checkpoint are trained again.
-    The record's ``parts`` list the starts, ``train_seconds`` sums the training kept."""
+    The record's ``parts`` list the starts, ``train_seconds`` sums the training kept. A
+    second process training the same ``out`` at once is refused (:data:`TRAINING_LOCK`)."""
     out = Path(out).with_suffix("")
     out.parent.mkdir(parents=True, exist_ok=True)
     folder = checkpoint_folder(out)
@@ -375,6 +381,18 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True,
             record["env_steps"] >= record["timesteps_planned"]):
         print(f"{out} is trained to {record['env_steps']} env steps already", flush=True)
         return record
+    claim = Claim.take(folder / TRAINING_LOCK)
+    if claim is None:
+        raise BlockingIOError(f"{out} is being trained by another process (it holds "
+                              f"{folder / TRAINING_LOCK})")
+    try:
+        return _train(config, out, folder, progress, resume)
+    finally:
+        claim.release(done=False)
+
+
+def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume: bool
+           ) -> dict:
     state = _run_state(folder, config, resume)
     last = state["checkpoints"][-1] if state["checkpoints"] else None
     done = last["steps"] if last else 0

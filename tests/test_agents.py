@@ -14,6 +14,7 @@ from stable_baselines3 import PPO
 
 import wsl_gym
 from baselines.agents import (
+    TRAINING_LOCK,
     ResumableCheckpoints,
     TrainConfig,
     checkpoint_folder,
@@ -27,6 +28,7 @@ from baselines.agents import (
 )
 from baselines.benchmark import run_benchmark
 from baselines.evaluation import run_episode
+from wsl_gym._io import Claim
 from wsl_gym.cli import main
 
 # CIV is tested elsewhere; the model sees observation v1, which loading, the benchmark and
@@ -266,7 +268,8 @@ def test_resume_restores_dqns_replay_buffer_and_keeps_the_latest_only(root, tmp_
     assert DQN.load(folder / "dqn_128_steps.zip", device="cpu").num_timesteps == 128
 
 
-def test_cli_resume_of_a_finished_run_trains_nothing(model, root, tmp_path, capsys):
+def test_cli_resume_of_a_finished_run_trains_nothing_and_a_busy_one_is_refused(model, root,
+                                                                              tmp_path, capsys):
     args = ["train", "--algo", "maskable_ppo", "--scenario", str(root), "--timesteps", "192",
             "--n-envs", "1", "--eval-every", "128", "--eval-episodes", "1",
             "--hyperparameters", json.dumps(HYPER), *MODEL_ENV, "--resume"]
@@ -278,3 +281,7 @@ def test_cli_resume_of_a_finished_run_trains_nothing(model, root, tmp_path, caps
     (tmp_path / "old_checkpoints" / "old_64_steps.zip").write_bytes(before)
     assert main([*args, "--out", str(tmp_path / "old")]) == 2
     assert "old_checkpoints has checkpoints but no run.json" in capsys.readouterr().err
+    busy = Claim.take(checkpoint_folder(tmp_path / "busy") / TRAINING_LOCK)  # another trainer
+    assert main([*args, "--out", str(tmp_path / "busy")]) == 2
+    assert "busy is being trained by another process" in capsys.readouterr().err
+    busy.release(done=False)
