@@ -378,7 +378,7 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True,
     folder = checkpoint_folder(out)
     record = run_record(out)
     if resume and record.get("config") == _portable(asdict(config)) and (
-            record["env_steps"] >= record["timesteps_planned"]):
+            record.get("env_steps", 0) >= record.get("timesteps_planned", np.inf)):
         print(f"{out} is trained to {record['env_steps']} env steps already", flush=True)
         return record
     claim = Claim.take(folder / TRAINING_LOCK)
