@@ -263,8 +263,8 @@ class ResumableCheckpoints(BaseCallback):
         return True
 
     def save(self, checkpoint: bool = True) -> None:
-        """Write the state at the model's step count, with a checkpoint unless not
-        ``checkpoint`` (the end of a run, whose model is ``<out>.zip``)."""
+        """Write the state at the model's step count and, with ``checkpoint``, the model and
+        its replay buffer first; at a run's end only the state (its model is ``<out>.zip``)."""
         steps = int(self.model.num_timesteps)
         self.part.update(to_steps=steps, seconds=time.perf_counter() - self.started)
         if checkpoint:
@@ -275,7 +275,8 @@ class ResumableCheckpoints(BaseCallback):
             if buffer is not None:
                 pickled = io.BytesIO()
                 self.model.save_replay_buffer(pickled)
-                atomic_write_bytes(self.folder / self._buffer_name(steps), pickled.getvalue())
+                atomic_write_bytes(self.folder / replay_buffer_file(self.name, steps),
+                                   pickled.getvalue())
             evaluation = self.evaluation
             self.state["checkpoints"].append({
                 "steps": steps, "seconds": self.seconds_before + self.part["seconds"],
@@ -288,12 +289,14 @@ class ResumableCheckpoints(BaseCallback):
                                        evaluation.evaluations_length, strict=True)]})
         atomic_write_json(self.folder / RUN_STATE, self.state)
         if checkpoint:
-            for old in self.folder.glob(self._buffer_name("*")):
-                if old.name != self._buffer_name(steps):
+            for old in self.folder.glob(replay_buffer_file(self.name, "*")):
+                if old.name != replay_buffer_file(self.name, steps):
                     old.unlink(missing_ok=True)
 
-    def _buffer_name(self, steps) -> str:
-        return f"{self.name}_replay_buffer_{steps}_steps.pkl"
+
+def replay_buffer_file(name: str, steps: int | str) -> str:
+    """The file name of run ``name``'s replay buffer at ``steps`` in its checkpoint folder."""
+    return f"{name}_replay_buffer_{steps}_steps.pkl"
 
 
 def _portable(obj):
@@ -419,7 +422,7 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
     if last:
         model = cls.load(folder / f"{out.name}_{done}_steps.zip", env=envs, device="cpu")
         if last["replay_buffer"]:
-            model.load_replay_buffer(folder / saver._buffer_name(done))
+            model.load_replay_buffer(folder / replay_buffer_file(out.name, done))
         model.set_random_seed(seed)
         _restore_evaluations(evaluation, last, done // config.n_envs)
         print(f"resuming {out} at {done} env steps (checkpoint of {folder})", flush=True)
