@@ -270,7 +270,8 @@ class ResumableCheckpoints(BaseCallback):
         if checkpoint:
             model = io.BytesIO()
             self.model.save(model)
-            atomic_write_bytes(self.folder / f"{self.name}_{steps}_steps.zip", model.getvalue())
+            atomic_write_bytes(self.folder / checkpoint_file(self.name, steps),
+                               model.getvalue())
             buffer = getattr(self.model, "replay_buffer", None)
             if buffer is not None:
                 pickled = io.BytesIO()
@@ -294,6 +295,11 @@ class ResumableCheckpoints(BaseCallback):
                     old.unlink(missing_ok=True)
 
 
+def checkpoint_file(name: str, steps: int | str) -> str:
+    """The file name of run ``name``'s model at ``steps`` in its checkpoint folder."""
+    return f"{name}_{steps}_steps.zip"
+
+
 def replay_buffer_file(name: str, steps: int | str) -> str:
     """The file name of run ``name``'s replay buffer at ``steps`` in its checkpoint folder."""
     return f"{name}_replay_buffer_{steps}_steps.pkl"
@@ -309,7 +315,7 @@ def _run_state(folder: Path, config: TrainConfig, resume: bool) -> dict:
     :data:`RUN_STATE` of ``folder``, which must hold the same settings but
     ``timesteps``. A new run refuses a folder that holds an earlier run's checkpoints."""
     path = folder / RUN_STATE
-    found = sorted(folder.glob("*_steps.zip"))
+    found = any(folder.glob(checkpoint_file("*", "*")))
     fresh = {"config": _portable(asdict(config)), "parts": [], "checkpoints": []}
     if not resume:
         if path.exists() or found:
@@ -420,7 +426,7 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
     if progress:
         callbacks.append(_ProgressBar(config.timesteps, done))
     if last:
-        model = cls.load(folder / f"{out.name}_{done}_steps.zip", env=envs, device="cpu")
+        model = cls.load(folder / checkpoint_file(out.name, done), env=envs, device="cpu")
         if last["replay_buffer"]:
             model.load_replay_buffer(folder / replay_buffer_file(out.name, done))
         model.set_random_seed(seed)
@@ -432,7 +438,6 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
     planned, why = planned_timesteps(model, config.timesteps, done)
     if planned != config.timesteps:
         print(f"training {planned} env steps, not {config.timesteps}: {why}", flush=True)
-    folder.mkdir(parents=True, exist_ok=True)
     threads = torch.get_num_threads()
     if isinstance(envs, CachedActionMasks) and config.n_envs > 1:  # the workers have the
         torch.set_num_threads(1)  # cores; the policy's small products are fast on one
@@ -493,7 +498,7 @@ def checkpoints(model: str | Path) -> list[tuple[int, Path]]:
     :func:`train` writes them) and of the final model, in training order."""
     model = Path(model)
     found = []
-    for path in (model.parent / f"{model.stem}_checkpoints").glob(f"{model.stem}_*_steps.zip"):
+    for path in checkpoint_folder(model).glob(checkpoint_file(model.stem, "*")):
         steps = path.stem[len(model.stem) + 1:-len("_steps")]
         if steps.isdigit():
             found.append((int(steps), path))
