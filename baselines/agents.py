@@ -76,7 +76,10 @@ class TrainConfig:
     ``pace_shaping``: weight of :class:`~wsl_gym.envs.PacingShaping` on the training envs
     (0: the env's own reward; the validation envs are never shaped).
     ``hyperparameters``: keyword arguments of the algorithm (SB3's defaults otherwise).
-    ``threads``: torch threads per env (default: cores / ``n_envs``)."""
+    ``threads``: torch threads per env (default: cores / ``n_envs``). ``imitate``: a paper
+    policy (:func:`~baselines.benchmark.paper_policies`) whose ``imitate_episodes``
+    training episodes the actor-critic is first cloned to (:mod:`baselines.imitation`;
+    ``None``: start from SB3's initial policy)."""
 
     algo: str = "maskable_ppo"
     scenario: str = "large-shift"
@@ -91,9 +94,23 @@ class TrainConfig:
     pace_shaping: float = 0.0
     hyperparameters: dict = field(default_factory=dict)
     threads: int | None = None
+    imitate: str | None = None
+    imitate_episodes: int = 40
 
     def __post_init__(self) -> None:
         algorithm(self.algo)
+        if self.imitate is not None:
+            from baselines.benchmark import paper_policies
+
+            if self.imitate not in paper_policies():
+                raise ValueError(f"imitate must name a paper policy, one of "
+                                 f"{sorted(paper_policies())} (found {self.imitate!r})")
+            if acts_greedily(algorithm(self.algo)):
+                raise ValueError(f"imitate needs an actor-critic algorithm (ppo, a2c, "
+                                 f"maskable_ppo), not {self.algo}")
+            if self.imitate_episodes < 1:
+                raise ValueError(f"imitate_episodes must be >= 1 (found "
+                                 f"{self.imitate_episodes})")
         if self.timesteps < 1 or self.n_envs < 1:
             raise ValueError(f"timesteps and n_envs must be >= 1 (found {self.timesteps}, "
                              f"{self.n_envs})")
@@ -435,6 +452,9 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
     else:
         model = cls("MlpPolicy", envs, seed=seed, verbose=0, device="cpu",
                     **config.hyperparameters)
+        if config.imitate:
+            state["imitation"] = _imitate(model, config, {**settings,
+                                                          "stream_range": train_range})
     planned, why = planned_timesteps(model, config.timesteps, done)
     if planned != config.timesteps:
         print(f"training {planned} env steps, not {config.timesteps}: {why}", flush=True)
@@ -449,7 +469,8 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
         eval_env.close()
     model.save(str(out) + ".zip")
     saver.save(checkpoint=False)
-    seconds = sum(p["seconds"] for p in state["parts"])
+    imitation = state.get("imitation")
+    seconds = sum(p["seconds"] for p in state["parts"]) + (imitation or {}).get("seconds", 0)
     record = {
         "config": asdict(config), "timesteps_planned": planned,
         "train_range": list(train_range),
@@ -463,8 +484,28 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
                                         evaluation.evaluations_results, strict=True)],
         "parts": state["parts"],
     }
+    if imitation:
+        record["imitation"] = imitation
     atomic_write_json(out.with_suffix(".json"), record)
     return record
+
+
+def _imitate(model, config: TrainConfig, settings: dict) -> dict:
+    """Clone ``model`` to ``config.imitate``'s episodes on a training env of ``settings``
+    (seeded apart from the training envs); the record of it (:mod:`baselines.imitation`)."""
+    from baselines.benchmark import paper_policies
+    from baselines.imitation import clone, demonstrations
+
+    started = time.perf_counter()
+    env = gym.make(wsl_gym.ENV_IDS[0], scenario=config.scenario, **settings)
+    policy = paper_policies()[config.imitate][0](config.seed)
+    demos = demonstrations(policy, env, config.imitate_episodes, 20_000 + config.seed,
+                           model.gamma)
+    env.close()
+    fit = clone(model, demos, seed=config.seed)
+    return {"policy": config.imitate, "episodes": demos.episodes,
+            "env_steps": len(demos.actions), "mean_return": demos.mean_return, **fit,
+            "seconds": time.perf_counter() - started}
 
 
 def load_agent(path: str | Path, env: gym.Env | None = None,

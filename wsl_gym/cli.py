@@ -229,7 +229,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                          seed=args.seed, n_envs=args.n_envs, env=_env_settings(args),
                          eval_every=args.eval_every, eval_episodes=args.eval_episodes,
                          pace_shaping=args.pace_shaping, hyperparameters=hyper,
-                         threads=args.threads)
+                         threads=args.threads, imitate=args.imitate,
+                         imitate_episodes=args.imitate_episodes)
     record = train(config, args.out, resume=args.resume)
     last = record["evaluations"][-1]["mean_return"] if record["evaluations"] else float("nan")
     print(f"{args.algo}: {record['env_steps']} env steps in {record['train_seconds']:.0f} s; "
@@ -539,6 +540,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pace-shaping", type=float, default=0.0,
                    help="weight of the pacing reward shaping on the training envs (0: none; "
                    "the episode return is unchanged, wsl_gym.envs.PacingShaping)")
+    p.add_argument("--imitate", default=None, metavar="POLICY",
+                   help="first clone the actor-critic to this paper policy's training "
+                   "episodes (e.g. adaptive-window; baselines.imitation), then train")
+    p.add_argument("--imitate-episodes", type=int, default=40,
+                   help="training episodes of --imitate's policy to clone")
     p.add_argument("--resume", action="store_true",
                    help="go on with OUT's run from its last checkpoint (the same settings; "
                    "--timesteps may grow); nothing to resume: train from the start; trained "
