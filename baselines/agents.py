@@ -503,6 +503,8 @@ def _imitate(model, config: TrainConfig, settings: dict) -> dict:
                            model.gamma)
     env.close()
     fit = clone(model, demos, seed=config.seed)
+    print(f"cloned {config.imitate} from {len(demos.actions)} env steps: agreement "
+          f"{fit['agreement']:.3f}, critic error {fit['value_mse']:.3g}", flush=True)
     return {"policy": config.imitate, "episodes": demos.episodes,
             "env_steps": len(demos.actions), "mean_return": demos.mean_return, **fit,
             "seconds": time.perf_counter() - started}

@@ -72,7 +72,7 @@ def demonstrations(policy, env, episodes: int, seed: int, gamma: float) -> Demon
                           episodes, float(np.mean(totals)), time.perf_counter() - start)
 
 
-def clone(model, demos: Demonstrations, epochs: int = 30, batch_size: int = 256,
+def clone(model, demos: Demonstrations, epochs: int = 100, batch_size: int = 256,
           learning_rate: float = 1e-3, seed: int = 0) -> dict:
     """Fit ``model.policy`` (an SB3 actor-critic policy; MaskablePPO's gets the masks) to
     ``demos``: cross entropy of the demonstrated actions plus the critic's mean squared
