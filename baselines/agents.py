@@ -327,6 +327,12 @@ def _portable(obj):
     return json.loads(json.dumps(obj))
 
 
+def _recorded_config(recorded: dict) -> dict:
+    """A config as a record or run state holds it, with the settings added since it was
+    written at their defaults (which is what that run trained with)."""
+    return {**_portable(asdict(TrainConfig())), **recorded}
+
+
 def _run_state(folder: Path, config: TrainConfig, resume: bool) -> dict:
     """The state a run of ``config`` starts from: a new one, or with ``resume`` the
     :data:`RUN_STATE` of ``folder``, which must hold the same settings but
@@ -348,8 +354,8 @@ def _run_state(folder: Path, config: TrainConfig, resume: bool) -> dict:
         return fresh
     try:
         state = json.loads(path.read_text())
-        theirs = state["config"]
-    except (ValueError, KeyError) as error:
+        theirs = _recorded_config(state["config"])
+    except (ValueError, KeyError, TypeError) as error:
         raise ValueError(f"{path} is not a run state ({error})") from error
     ours = fresh["config"]
     for key in sorted((set(theirs) | set(ours)) - {"timesteps"}):
@@ -403,7 +409,7 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True,
     out.parent.mkdir(parents=True, exist_ok=True)
     folder = checkpoint_folder(out)
     record = run_record(out)
-    if resume and record.get("config") == _portable(asdict(config)) and (
+    if resume and _recorded_config(record.get("config", {})) == _portable(asdict(config)) and (
             record.get("env_steps", 0) >= record.get("timesteps_planned", np.inf)):
         print(f"{out} is trained to {record['env_steps']} env steps already", flush=True)
         return record

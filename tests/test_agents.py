@@ -14,6 +14,7 @@ from stable_baselines3 import PPO
 
 import wsl_gym
 from baselines.agents import (
+    RUN_STATE,
     TRAINING_LOCK,
     ResumableCheckpoints,
     TrainConfig,
@@ -244,6 +245,14 @@ def test_a_stopped_run_resumes_from_its_checkpoint_on_the_unbroken_runs_schedule
         np.testing.assert_array_equal(a, b)
 
 
+def _as_written_before_imitation(path):
+    """Rewrite a run record or state as versions before ``imitate`` wrote it."""
+    content = json.loads(path.read_text())
+    for key in ("imitate", "imitate_episodes"):
+        del content["config"][key]
+    path.write_text(json.dumps(content))
+
+
 def test_resume_restores_dqns_replay_buffer_and_keeps_the_latest_only(root, tmp_path,
                                                                        monkeypatch):
     from stable_baselines3 import DQN
@@ -260,6 +269,7 @@ def test_resume_restores_dqns_replay_buffer_and_keeps_the_latest_only(root, tmp_
             train(config, out, progress=False)
     folder = checkpoint_folder(out)
     assert [p.name for p in folder.glob("*.pkl")] == ["dqn_replay_buffer_64_steps.pkl"]
+    _as_written_before_imitation(folder / RUN_STATE)  # resumable all the same
     record = train(config, out, progress=False, resume=True)
     assert record["env_steps"] == 160
     assert [p.name for p in folder.glob("*.pkl")] == ["dqn_replay_buffer_128_steps.pkl"]
@@ -277,6 +287,12 @@ def test_cli_resume_of_a_finished_run_trains_nothing_and_a_busy_one_is_refused(m
     assert main([*args, "--out", str(model.with_suffix(""))]) == 0
     assert "trained to 192 env steps already" in capsys.readouterr().out
     assert model.read_bytes() == before
+    earlier = tmp_path / "earlier"  # the same run, recorded before the imitate settings
+    shutil.copy(model, earlier.with_suffix(".zip"))
+    shutil.copy(model.with_suffix(".json"), earlier.with_suffix(".json"))
+    _as_written_before_imitation(earlier.with_suffix(".json"))
+    assert main([*args, "--out", str(earlier)]) == 0
+    assert "trained to 192 env steps already" in capsys.readouterr().out
     (tmp_path / "old_checkpoints").mkdir()  # checkpoints of a version that could not resume
     (tmp_path / "old_checkpoints" / "old_64_steps.zip").write_bytes(before)
     assert main([*args, "--out", str(tmp_path / "old")]) == 2
