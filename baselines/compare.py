@@ -41,11 +41,12 @@ def confidence_interval(values: Sequence[float], level: float = 0.95) -> tuple[f
     return float(v.mean()), float(half)
 
 
-def _cell(values: list[float]) -> str:
+def _cell(values: list[float], decimals: int = 1) -> str:
     if not values:
         return "n/a"
     mean, half = confidence_interval([100 * v for v in values])
-    return f"{mean:.1f} ± {half:.1f}" if np.isfinite(half) else f"{mean:.1f}"
+    return (f"{mean:.{decimals}f} ± {half:.{decimals}f}" if np.isfinite(half)
+            else f"{mean:.{decimals}f}")
 
 
 def _run_records(models: Sequence[str | Path]) -> dict[str, list[dict]]:
@@ -69,14 +70,15 @@ def _full_action(runs: list[dict]) -> bool:
 
 
 def compare_table(rows: list[dict], budgets: Sequence[int], models: Sequence[str | Path] = (),
-                  n_heuristics: int = 3) -> str:
+                  n_heuristics: int = 3, decimals: int = 1) -> str:
     """Markdown: per scenario with learned rows, the best ``n_heuristics`` AL policies (and
     the best stream-based one, and the best AL + SS positives-only combination when the
     rows have one) and each learned agent, test mAP (×100) mean ± 95% CI per budget over
     all their rows (seeds x trials), with n, training time and env steps; then each learned
     agent's paired difference to the best stream-based heuristic (row by row against its
     episode of the same trial, budget: the same window and seed model), and a full-action
-    agent's (its run records: pseudo-label action and CIV on) to the best AL + SS one."""
+    agent's (its run records: pseudo-label action and CIV on) to the best AL + SS one.
+    ``decimals``: digits after the point of every mean and half-width."""
     records = _run_records(models)
     paired = ["", "| scenario | agent | vs | " + " | ".join(f"Δ budget {b}" for b in budgets)
               + " |", "|---|---|---|" + "---|" * len(budgets)]
@@ -108,11 +110,11 @@ def compare_table(rows: list[dict], budgets: Sequence[int], models: Sequence[str
                        if r["policy"] == ref_name}
                 cells = [_cell([r["map_test"] - ref[r["trial"], b] for r in mine
                                 if agent_group(r["policy"]) == name and r["budget"] == b
-                                and (r["trial"], b) in ref]) for b in budgets]
+                                and (r["trial"], b) in ref], decimals) for b in budgets]
                 paired.append(f"| {scenario} | {name} | {ref_name} | " + " | ".join(cells)
                               + " |")
         for name in heuristics + learned:
-            cells = [_cell(values(name, b)) for b in budgets]
+            cells = [_cell(values(name, b), decimals) for b in budgets]
             n = "/".join(str(len(values(name, b))) for b in budgets)
             if name in AL_POLICIES or name in AL_SS:
                 kind = ("AL + SS" if name in AL_SS else

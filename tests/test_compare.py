@@ -55,6 +55,8 @@ def test_compare_table_ranks_heuristics_and_pools_seeds(tmp_path):
     mean, half = confidence_interval([-25.0, -26.0, -25.0, -26.0])
     cell = f"{mean:.1f} ± {half:.1f}"
     assert table[-1] == f"| w | maskable_ppo:b10 | adaptive-window | {cell} | {cell} |"
+    finer = compare_table(rows, [10, 40], models, n_heuristics=2, decimals=2).splitlines()
+    assert finer[-1].endswith(f"| {mean:.2f} ± {half:.2f} | {mean:.2f} ± {half:.2f} |")
 
 
 def test_compare_table_is_empty_without_learned_rows():

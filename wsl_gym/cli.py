@@ -265,7 +265,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     if not results.exists():
         raise FileNotFoundError(f"no benchmark results at {results}")
     table = compare_table(json.loads(results.read_text())["rows"], _budgets(args.budgets),
-                          args.models, args.heuristics)
+                          args.models, args.heuristics, args.decimals)
     if not table:
         raise ValueError(f"{results} holds no rows of a trained agent; run `wsl-gym "
                          f"evaluate` first")
@@ -585,6 +585,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the agents' .zip files (their .json run records give the costs)")
     p.add_argument("--budgets", default="10,40", help="comma-separated budgets")
     p.add_argument("--heuristics", type=int, default=3, help="best heuristics listed")
+    p.add_argument("--decimals", type=int, default=1,
+                   help="digits after the point of the means and intervals")
     p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser(
