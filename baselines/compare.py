@@ -69,8 +69,19 @@ def _full_action(runs: list[dict]) -> bool:
                               for e in envs)
 
 
+def _paired(rows: list[dict], name: str, ref: dict, budget: int, by_trial: bool) -> list[float]:
+    """The agent group's test-mAP differences to its reference episodes at one budget."""
+    by = {}
+    for r in rows:
+        if agent_group(r["policy"]) == name and r["budget"] == budget and (
+                r["trial"], budget) in ref:
+            by.setdefault(r["trial"], []).append(r["map_test"] - ref[r["trial"], budget])
+    return ([float(np.mean(v)) for v in by.values()] if by_trial
+            else [d for v in by.values() for d in v])
+
+
 def compare_table(rows: list[dict], budgets: Sequence[int], models: Sequence[str | Path] = (),
-                  n_heuristics: int = 3, decimals: int = 1) -> str:
+                  n_heuristics: int = 3, decimals: int = 1, by_trial: bool = False) -> str:
     """Markdown: per scenario with learned rows, the best ``n_heuristics`` AL policies (and
     the best stream-based one, and the best AL + SS positives-only combination when the
     rows have one) and each learned agent, test mAP (×100) mean ± 95% CI per budget over
@@ -78,7 +89,10 @@ def compare_table(rows: list[dict], budgets: Sequence[int], models: Sequence[str
     agent's paired difference to the best stream-based heuristic (row by row against its
     episode of the same trial, budget: the same window and seed model), and a full-action
     agent's (its run records: pseudo-label action and CIV on) to the best AL + SS one.
-    ``decimals``: digits after the point of every mean and half-width."""
+    ``decimals``: digits after the point of every mean and half-width. ``by_trial``: each
+    trial's differences averaged over the agent's seeds first, so the interval is over
+    trials only (wider: the seeds of one trial share its window and its reference
+    episode)."""
     records = _run_records(models)
     paired = ["", "| scenario | agent | vs | " + " | ".join(f"Δ budget {b}" for b in budgets)
               + " |", "|---|---|---|" + "---|" * len(budgets)]
@@ -108,9 +122,8 @@ def compare_table(rows: list[dict], budgets: Sequence[int], models: Sequence[str
             for ref_name in stream + (combined if full else []):
                 ref = {(r["trial"], r["budget"]): r["map_test"] for r in mine
                        if r["policy"] == ref_name}
-                cells = [_cell([r["map_test"] - ref[r["trial"], b] for r in mine
-                                if agent_group(r["policy"]) == name and r["budget"] == b
-                                and (r["trial"], b) in ref], decimals) for b in budgets]
+                cells = [_cell(_paired(mine, name, ref, b, by_trial), decimals)
+                         for b in budgets]
                 paired.append(f"| {scenario} | {name} | {ref_name} | " + " | ".join(cells)
                               + " |")
         for name in heuristics + learned:

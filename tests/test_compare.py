@@ -57,6 +57,10 @@ def test_compare_table_ranks_heuristics_and_pools_seeds(tmp_path):
     assert table[-1] == f"| w | maskable_ppo:b10 | adaptive-window | {cell} | {cell} |"
     finer = compare_table(rows, [10, 40], models, n_heuristics=2, decimals=2).splitlines()
     assert finer[-1].endswith(f"| {mean:.2f} ± {half:.2f} | {mean:.2f} ± {half:.2f} |")
+    # by trial: seeds 0 and 1 averaged per trial first, -25 and -26, the interval over 2
+    mean, half = confidence_interval([-25.0, -26.0])
+    by_trial = compare_table(rows, [10, 40], models, n_heuristics=2, by_trial=True)
+    assert by_trial.splitlines()[-1].endswith(f"| {mean:.1f} ± {half:.1f} |")
 
 
 def test_compare_table_is_empty_without_learned_rows():

@@ -265,7 +265,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     if not results.exists():
         raise FileNotFoundError(f"no benchmark results at {results}")
     table = compare_table(json.loads(results.read_text())["rows"], _budgets(args.budgets),
-                          args.models, args.heuristics, args.decimals)
+                          args.models, args.heuristics, args.decimals, args.by_trial)
     if not table:
         raise ValueError(f"{results} holds no rows of a trained agent; run `wsl-gym "
                          f"evaluate` first")
@@ -587,6 +587,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--heuristics", type=int, default=3, help="best heuristics listed")
     p.add_argument("--decimals", type=int, default=1,
                    help="digits after the point of the means and intervals")
+    p.add_argument("--by-trial", action="store_true",
+                   help="paired differences averaged over seeds per trial, the interval over "
+                   "trials only (wider)")
     p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser(
