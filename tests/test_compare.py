@@ -94,3 +94,11 @@ def test_full_action_agents_are_also_paired_with_the_best_al_ss_combination(tmp_
         f"| w | maskable_ppo:al | adaptive-window | {cell(*vs_aw)} |",
         f"| w | maskable_ppo:full | adaptive-window | {cell(*vs_aw)} |",
         f"| w | maskable_ppo:full | adaptive-window+ss-positives | {cell(*vs_ss)} |"]
+
+
+def test_compare_cli_refuses_negative_decimals():
+    from wsl_gym.cli import build_parser
+
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["compare", "--decimals", "-1"])
+    assert build_parser().parse_args(["compare", "--decimals", "3"]).decimals == 3

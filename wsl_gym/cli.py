@@ -585,8 +585,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the agents' .zip files (their .json run records give the costs)")
     p.add_argument("--budgets", default="10,40", help="comma-separated budgets")
     p.add_argument("--heuristics", type=int, default=3, help="best heuristics listed")
-    p.add_argument("--decimals", type=int, default=1,
-                   help="digits after the point of the means and intervals")
+    p.add_argument("--decimals", type=int, default=1, choices=range(7), metavar="N",
+                   help="digits after the point of the means and intervals (0-6)")
     p.add_argument("--by-trial", action="store_true",
                    help="paired differences averaged over seeds per trial, the interval over "
                    "trials only (wider)")
