@@ -22,6 +22,7 @@ import json
 import multiprocessing
 import os
 import time
+from collections import defaultdict
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -45,6 +46,7 @@ from wsl_gym import zoo
 from wsl_gym._fork import main_not_reimported
 from wsl_gym._io import atomic_write_bytes, atomic_write_json
 from wsl_gym._progress import progress_bar
+from wsl_gym.envs.assets import seed_cache_budget, seed_cache_bytes
 
 __all__ = ["AL_POLICIES", "ENGINES", "paper_policies", "run_benchmark", "table1"]
 
@@ -210,11 +212,18 @@ def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequenc
 def _make_seeds(queue: list[tuple], progress: bool) -> None:
     """Fit each (scenario, trial, settings)' seed detector and its kernel rows into their
     caches here, with every core, before the workers start: in the workers one would
-    compute them on one core while the others wait for its lock."""
+    compute them on one core while the others wait for its lock. Only the first trials'
+    that fit in a scenario's seed-cache budget: later ones would be pruned before their
+    episodes, so the workers fit those when they get there."""
     envs = {(job[0], job[3], repr(sorted(job[4].items()))): job for job in queue}
+    budget, made = seed_cache_budget(), defaultdict(dict)
     with progress_bar(len(envs), "seed detectors", enabled=progress) as bar:
         for scenario, _, _, trial, settings in envs.values():
-            _make_env(scenario, trial, settings, settings.get("observation", "v0")).close()
+            if sum(made[scenario].values()) <= budget:
+                env = _make_env(scenario, trial, settings, settings.get("observation", "v0"))
+                made[scenario][env.unwrapped.seed_cache] = seed_cache_bytes(
+                    env.unwrapped.seed_cache)
+                env.close()
             bar.update()
 
 

@@ -282,8 +282,9 @@ class FrameBank:
         self.counts = np.asarray(features.num_proposals, dtype=np.int64)
         self.sizes = np.array([[f.width, f.height] for f in self.frames],
                               dtype=np.float64).reshape(n, 2)
-        if self.cache is not None and self._cache_paths()[0].exists():
-            self._kernel, self._refine = self._open_cache()
+        cached = self._open_cache() if self.cache is not None else None
+        if cached is not None:
+            self._kernel, self._refine = cached
             self._ready = np.ones(n, dtype=bool)
         else:
             self._kernel = np.zeros((n, p, basis.n_centers), dtype=np.float32)
@@ -303,12 +304,17 @@ class FrameBank:
         return (self.cache.with_name(self.cache.name + ".kernel.npy"),
                 self.cache.with_name(self.cache.name + ".refine.npy"))
 
-    def _open_cache(self) -> tuple[np.ndarray, np.ndarray]:
-        """The cached arrays, memory-mapped copy-on-write, checked against this split."""
+    def _open_cache(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The cached arrays, memory-mapped copy-on-write, checked against this split;
+        None when they are not there (never written, or pruned: a map opened before its
+        file was deleted stays valid)."""
         # copy-on-write maps (never written): shared page cache, and torch takes them
         # without its warning about read-only arrays; plain ndarray views index faster
-        arrays = tuple(np.load(path, mmap_mode="c").view(np.ndarray)
-                       for path in self._cache_paths())
+        try:
+            arrays = tuple(np.load(path, mmap_mode="c").view(np.ndarray)
+                           for path in self._cache_paths())
+        except FileNotFoundError:
+            return None
         n, p = self.features.boxes.shape[:2]
         expected = ((n, p, self.basis.n_centers),
                     (n, p, self.basis.refine_dims(self.features.roi_features.shape[2])))
@@ -352,7 +358,7 @@ class FrameBank:
         with file_lock(self.cache.with_name(self.cache.name + ".lock")):
             if not self._cache_paths()[0].exists():
                 self._write_cache(batch)
-        self._kernel, self._refine = self._open_cache()
+            self._kernel, self._refine = self._open_cache()  # in the lock: pruning waits
         self._ready[:] = True
         return self
 

@@ -4,7 +4,10 @@
 (default ``~/.cache/wsl-gym``) unless it is there and intact; a path is used as is.
 ``load_assets`` prepares the feature cache when needed and fits the seed detector, whose
 pickle is cached beside the features under a name derived from the detector's
-``MODEL_VERSION``, its config and the feature fingerprint (temp file + rename).
+``MODEL_VERSION``, its config and the feature fingerprint (temp file + rename). Each
+seed (each detector seed of a benchmark's trials) keeps its kernel rows beside it, a few
+GB on a large scenario, so :func:`prune_seed_caches` bounds what the other seeds keep:
+``$WSL_GYM_SEED_CACHE_GB`` (20) per scenario, least recently used first out.
 
 This runs inside ``gym.make``, from whatever script the user wrote, so it starts no
 processes: a spawned or forkserver worker re-imports the caller's ``__main__``, which
@@ -21,11 +24,12 @@ import hashlib
 import json
 import os
 import pickle
+import re
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from wsl_gym._io import atomic_write_bytes, file_lock
+from wsl_gym._io import Claim, atomic_write_bytes, file_lock
 from wsl_gym.data import Scenario, load_scenario
 from wsl_gym.data.synthetic import make_scenario
 from wsl_gym.data.synthetic.presets import PRESETS
@@ -34,7 +38,11 @@ from wsl_gym.detector.online import MODEL_VERSION, DetectorConfig, OnlineDetecto
 from wsl_gym.detector.protocol import seed_detector
 from wsl_gym.features.cache import SplitFeatures, load_features, prepare_features
 
-__all__ = ["Assets", "home", "load_assets", "resolve_scenario"]
+__all__ = ["Assets", "home", "load_assets", "prune_seed_caches", "resolve_scenario",
+           "seed_cache_budget", "seed_cache_bytes"]
+
+SEED_CACHE_BUDGET = "WSL_GYM_SEED_CACHE_GB"
+_SEED_FILE = re.compile(r"seed-detector-([0-9a-f]{16})\.")
 
 
 def home() -> Path:
@@ -93,9 +101,70 @@ def load_assets(scenario: str | Path, config: DetectorConfig) -> Assets:
         if path.exists():
             with open(path, "rb") as f:
                 detector = pickle.load(f)
+            os.utime(path)  # used now: the last to be pruned
         else:
             start = time.perf_counter()
             detector = seed_detector(loaded, features, config)
             fit_seconds = time.perf_counter() - start
             atomic_write_bytes(path, pickle.dumps(detector, protocol=pickle.HIGHEST_PROTOCOL))
+    prune_seed_caches(path.parent, keep=key, budget=seed_cache_budget())
     return Assets(loaded, features, detector, path.with_suffix(""), fit_seconds)
+
+
+def seed_cache_budget() -> int:
+    """Bytes of other seeds' caches a scenario keeps: ``$WSL_GYM_SEED_CACHE_GB`` GB (20)."""
+    text = os.environ.get(SEED_CACHE_BUDGET, "20")
+    try:
+        gb = float(text)
+    except ValueError:
+        gb = -1.0
+    if not 0 <= gb < float("inf"):
+        raise ValueError(f"{SEED_CACHE_BUDGET} must be a number of GB >= 0 (found {text!r})")
+    return int(gb * 1e9)
+
+
+def seed_cache_bytes(cache: Path) -> int:
+    """Bytes on disk of the seed cache ``cache`` (:attr:`Assets.cache`): its pickle and
+    its kernel rows."""
+    return sum(path.stat().st_size for path in cache.parent.glob(f"{cache.name}.*")
+               if path.suffix != ".lock")
+
+
+def prune_seed_caches(features_dir: Path, keep: str, budget: int) -> list[str]:
+    """Delete the seed-detector caches of ``features_dir`` (pickle and kernel rows) other
+    than ``keep``'s, least recently used first, until the rest hold at most ``budget``
+    bytes; returns the keys deleted. A seed that a process is loading, fitting or
+    writing rows of (one of its locks held) is left; one whose rows a process has open
+    stays readable there (the files go, the maps stay valid), and a process that finds
+    its seed pruned fits it, or computes its rows, again."""
+    with file_lock(features_dir / ".seed-detector-prune.lock"):
+        return _prune_locked(features_dir, keep, budget)
+
+
+def _prune_locked(features_dir: Path, keep: str, budget: int) -> list[str]:
+    entries: dict[str, list[Path]] = {}
+    for path in features_dir.glob("seed-detector-*"):
+        match = _SEED_FILE.match(path.name)
+        if match and match.group(1) != keep:
+            entries.setdefault(match.group(1), []).append(path)
+    data = {key: found for key, paths in entries.items()  # lock files stay: skip them
+            if (found := [p for p in paths if p.suffix != ".lock"])}
+    stats = {key: [p.stat() for p in paths] for key, paths in data.items()}
+    held = sum(s.st_size for found in stats.values() for s in found)
+    pruned = []
+    for key in sorted(data, key=lambda k: max(s.st_mtime for s in stats[k])):
+        if held <= budget:
+            break
+        claims = [Claim.take(lock) for lock in entries[key] if lock.suffix == ".lock"]
+        try:
+            if all(claims):
+                # kernel rows first: their file marks a split's cache as there
+                for path in sorted(data[key], key=lambda p: not p.name.endswith(".kernel.npy")):
+                    path.unlink(missing_ok=True)
+                held -= sum(s.st_size for s in stats[key])
+                pruned.append(key)
+        finally:
+            for claim in claims:
+                if claim is not None:
+                    claim.release(done=False)
+    return pruned

@@ -267,6 +267,7 @@ class StreamLabelingEnv(gym.Env):
         assets = load_assets(self.scenario_arg, replace(cfg.detector, seed=cfg.seed))
         self.scenario = assets.scenario
         self.seed_detector = assets.seed
+        self.seed_cache = assets.cache
         self._stream, self._val, self._test = (assets.bank(s, cfg.device)
                                                for s in ("stream", "val", "test"))
         self._image_features = np.asarray(assets.features["stream"].image_features,
