@@ -88,8 +88,11 @@ def test_a_pruned_seed_stays_readable_where_open_and_comes_back_the_same(
     rows = np.array(bank.kernel_block(np.arange(len(bank))))
     map_before = first.seed.evaluate(bank).map
     second = load_assets(root, DetectorConfig(seed=2))  # budget 0: seed 1 goes
-    second.bank("test")
     features = root / "features"
+    # rows another process wrote meanwhile go when this one maps its own
+    written_meanwhile = _seed_entry(features, "f" * 16, 300, used=1.0)
+    second.bank("test")
+    assert not any(p.exists() for p in written_meanwhile)
     assert not list(features.glob(f"{first.cache.name}.*.npy"))
     assert not first.cache.with_suffix(".pkl").exists()
     assert list(features.glob(f"{second.cache.name}.*.npy"))  # the seed in use stays

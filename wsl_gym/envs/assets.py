@@ -7,7 +7,9 @@ pickle is cached beside the features under a name derived from the detector's
 ``MODEL_VERSION``, its config and the feature fingerprint (temp file + rename). Each
 seed (each detector seed of a benchmark's trials) keeps its kernel rows beside it, a few
 GB on a large scenario, so :func:`prune_seed_caches` bounds what the other seeds keep:
-``$WSL_GYM_SEED_CACHE_GB`` (20) per scenario, least recently used first out.
+``$WSL_GYM_SEED_CACHE_GB`` (20) per scenario, least recently used first out, each time
+a seed is loaded and each time a split's rows are mapped (written by this process, or,
+while it fitted, by others).
 
 This runs inside ``gym.make``, from whatever script the user wrote, so it starts no
 processes: a spawned or forkserver worker re-imports the caller's ``__main__``, which
@@ -82,8 +84,15 @@ class Assets:
         ``<cache>.<split>.*.npy``."""
         bank = self.seed.bank(self.features[split], self.scenario.splits[split],
                               cache=self.cache.with_name(f"{self.cache.name}.{split}"),
-                              device=device)
-        return bank.precompute()
+                              device=device).precompute()
+        self.prune()  # its rows may be new, and other processes' seeds too
+        return bank
+
+    def prune(self) -> list[str]:
+        """Bring the scenario's other seeds' caches within :func:`seed_cache_budget`
+        (:func:`prune_seed_caches`); returns the keys deleted."""
+        return prune_seed_caches(self.cache.parent, keep=self.cache.name.split("-")[-1],
+                                 budget=seed_cache_budget())
 
 
 def load_assets(scenario: str | Path, config: DetectorConfig) -> Assets:
@@ -107,8 +116,9 @@ def load_assets(scenario: str | Path, config: DetectorConfig) -> Assets:
             detector = seed_detector(loaded, features, config)
             fit_seconds = time.perf_counter() - start
             atomic_write_bytes(path, pickle.dumps(detector, protocol=pickle.HIGHEST_PROTOCOL))
-    prune_seed_caches(path.parent, keep=key, budget=seed_cache_budget())
-    return Assets(loaded, features, detector, path.with_suffix(""), fit_seconds)
+    assets = Assets(loaded, features, detector, path.with_suffix(""), fit_seconds)
+    assets.prune()
+    return assets
 
 
 def seed_cache_budget() -> int:
