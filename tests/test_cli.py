@@ -24,7 +24,9 @@ def test_help(command, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main([command, "--help"])
     assert exit_info.value.code == 0
-    assert "usage: wsl-gym " + command in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "usage: wsl-gym " + command in out
+    assert "%%" not in out  # a description is printed as written, not %-formatted
 
 
 def test_make_and_show_scenario(tmp_path, capsys):

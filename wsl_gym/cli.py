@@ -578,7 +578,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="From a benchmark folder's results.json, write agents.md: per scenario "
         "with trained-agent rows, the best AL heuristics (and the best stream-based one) and "
         "each learned agent (models named NAME_s<seed> pooled as seeds of one agent), test "
-        "mAP mean ± 95%% CI per budget, training time and env steps per seed.",
+        "mAP mean ± 95% CI per budget, training time and env steps per seed.",
     )
     p.add_argument("--results", type=Path, default=Path("results"), help="benchmark folder")
     p.add_argument("--models", type=Path, nargs="*", default=[],
