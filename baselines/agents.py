@@ -17,6 +17,7 @@ import io
 import json
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -65,7 +66,10 @@ def algorithm(name: str) -> type:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """One training run. ``scenario``: preset or directory. ``timesteps``: env steps in all.
+    """One training run. ``scenario``: preset or directory, or ``W`` of them (worlds),
+    comma-separated or as a sequence: training env ``k`` plays world ``k mod W`` (``n_envs``
+    a multiple of ``W``), validation each world ``eval_episodes / W`` times (a multiple of
+    ``W`` too). ``timesteps``: env steps in all.
     ``seed``: the agent's and the training envs' (detector seed 0, the benchmark's first
     trial, unless ``env`` says otherwise). ``n_envs``: parallel envs (``SubprocVecEnv``
     when > 1). ``train_share``: the first part of the stream that training windows come
@@ -99,7 +103,16 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         algorithm(self.algo)
+        if not isinstance(self.scenario, str):  # a sequence of worlds: one string, as recorded
+            object.__setattr__(self, "scenario", ",".join(map(str, self.scenario)))
+        if "" in self.worlds or self.n_envs % len(self.worlds) or (
+                self.eval_episodes % len(self.worlds)):
+            raise ValueError(f"n_envs ({self.n_envs}) and eval_episodes "
+                             f"({self.eval_episodes}) must be multiples of the worlds in "
+                             f"scenario {self.scenario!r} ({len(self.worlds)}), none empty")
         if self.imitate is not None:
+            if len(self.worlds) > 1:
+                raise ValueError("imitate needs a single training world")
             from baselines.benchmark import paper_policies
 
             if self.imitate not in paper_policies():
@@ -116,6 +129,11 @@ class TrainConfig:
                              f"{self.n_envs})")
         if not 0 < self.train_share < 1:
             raise ValueError(f"train_share must be in (0, 1) (found {self.train_share})")
+
+    @property
+    def worlds(self) -> list[str]:
+        """The scenarios of ``scenario``, one per world."""
+        return self.scenario.split(",")
 
 
 def _make_env(scenario: str, settings: dict, seed: int, threads: int, shaping: float):
@@ -165,23 +183,31 @@ class CachedActionMasks(VecEnvWrapper):
         return self.venv.env_method(method_name, *args, indices=indices, **kwargs)
 
 
-def make_vec_env(scenario: str, settings: dict, n_envs: int, seed: int,
-                 threads: int | None = None, shaping: float = 0.0) -> VecEnv:
+def make_vec_env(scenario: str, settings: dict | Sequence[dict], n_envs: int, seed: int,
+                 threads: int | None = None, shaping: float = 0.0,
+                 in_process: bool = False) -> VecEnv:
     """``n_envs`` monitored envs, env ``k`` seeded ``seed + k``: in this process over one
     loaded scenario (:class:`~wsl_gym.envs.SB3VecEnv`, 1.5x-1.8x the env steps per second
     of worker processes here), or, with :class:`~wsl_gym.envs.PacingShaping` of weight
-    ``shaping`` > 0 (a wrapper of single envs), in ``SubprocVecEnv`` workers when
-    ``n_envs`` > 1, each with ``threads`` torch threads (default: cores / ``n_envs``; in
-    one process ``threads``, when given, is this process's)."""
-    if not shaping:
+    ``shaping`` > 0 (a wrapper of single envs) or several worlds (``scenario`` comma-separated,
+    env ``k`` on world ``k mod W`` with ``settings[k mod W]``), in ``SubprocVecEnv`` workers
+    when ``n_envs`` > 1 and not ``in_process``, each with ``threads`` torch threads (default:
+    cores / ``n_envs``; in this process ``threads``, when given, is this process's)."""
+    worlds = scenario.split(",")
+    per_world = [settings] * len(worlds) if isinstance(settings, dict) else list(settings)
+    if len(per_world) != len(worlds):
+        raise ValueError(f"{len(per_world)} settings for the {len(worlds)} worlds of "
+                         f"{scenario!r}")
+    if not shaping and len(worlds) == 1:
         if threads:
             torch.set_num_threads(threads)  # this process steps every env
-        venv = SB3VecEnv(StreamLabelingVectorEnv(n_envs, scenario=scenario, **settings))
+        venv = SB3VecEnv(StreamLabelingVectorEnv(n_envs, scenario=scenario, **per_world[0]))
         venv.seed(seed)
         return VecMonitor(venv)
-    threads = threads or max(1, (os.cpu_count() or 1) // n_envs)
-    fns = [_make_env(scenario, settings, seed + k, threads, shaping) for k in range(n_envs)]
-    if n_envs == 1:
+    threads = threads or max(1, (os.cpu_count() or 1) // (1 if in_process else n_envs))
+    fns = [_make_env(worlds[k % len(worlds)], per_world[k % len(worlds)], seed + k, threads,
+                     shaping) for k in range(n_envs)]
+    if n_envs == 1 or in_process:
         return CachedActionMasks(DummyVecEnv(fns))
     with main_not_reimported():
         return CachedActionMasks(SubprocVecEnv(fns, start_method="forkserver"))
@@ -430,12 +456,14 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
     done = last["steps"] if last else 0
     seed = resume_seed(config.seed, done) if last else config.seed
     state["parts"].append({"from_steps": done, "to_steps": done, "seconds": 0.0, "seed": seed})
-    train_range, val_range = stream_split(config.scenario, config.train_share)
+    splits = [stream_split(world, config.train_share) for world in config.worlds]
     settings = {"seed": 0, "report_test": False, **config.env}  # no test mAP: unread
-    envs = make_vec_env(config.scenario, {**settings, "stream_range": train_range},
+    envs = make_vec_env(config.scenario, [{**settings, "stream_range": train}
+                                          for train, _ in splits],
                         config.n_envs, seed, config.threads, config.pace_shaping)
-    eval_env = make_vec_env(config.scenario, {**settings, "stream_range": val_range}, 1,
-                            10_000 + config.seed, config.threads)
+    eval_env = make_vec_env(config.scenario, [{**settings, "stream_range": val}
+                                              for _, val in splits],
+                            len(splits), 10_000 + config.seed, config.threads, in_process=True)
     cls = algorithm(config.algo)
     if config.algo == "maskable_ppo":
         from sb3_contrib.common.maskable.callbacks import MaskableEvalCallback as Eval
@@ -460,7 +488,7 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
                     **config.hyperparameters)
         if config.imitate:
             state["imitation"] = _imitate(model, config, {**settings,
-                                                          "stream_range": train_range})
+                                                          "stream_range": splits[0][0]})
     planned, why = planned_timesteps(model, config.timesteps, done)
     if planned != config.timesteps:
         print(f"training {planned} env steps, not {config.timesteps}: {why}", flush=True)
@@ -479,8 +507,10 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
     seconds = sum(p["seconds"] for p in state["parts"]) + (imitation or {}).get("seconds", 0)
     record = {
         "config": asdict(config), "timesteps_planned": planned,
-        "train_range": list(train_range),
-        "validation_range": list(val_range), "train_seconds": seconds,
+        # one world: its (start, stop); several: one (start, stop) per world, in order
+        **{key: list(ranges[0]) if len(splits) == 1 else [list(r) for r in ranges]
+           for key, ranges in zip(("train_range", "validation_range"), zip(*splits))},
+        "train_seconds": seconds,
         "env_steps": int(model.num_timesteps),
         # training env steps per second of learn(): updates and evaluations included
         "env_steps_per_second": int(model.num_timesteps) / seconds,

@@ -116,6 +116,38 @@ def test_cached_action_masks_are_the_envs_own_through_autoresets(root):
     venv.close()
 
 
+def test_each_env_plays_its_world_and_a_run_over_two_worlds_records_both(root, tmp_path):
+    """Several worlds: env k plays world k mod W with that world's settings, in training and
+    in validation, and the record keeps each world's frame ranges."""
+    other = shutil.copytree(root, tmp_path / "other")
+    worlds = f"{root},{other}"
+    settings = [{"window": 6, "budget": 2, "cross_validate": False, "stream_range": r}
+                for r in ((0, 20), (20, 40))]
+    venv = make_vec_env(worlds, settings, n_envs=4, seed=0, in_process=True)
+    venv.reset()
+    envs = [e.unwrapped for e in venv.venv.envs]
+    assert [e.scenario.root for e in envs] == [root, other, root, other]
+    assert [e.config.stream_range for e in envs] == [(0, 20), (20, 40)] * 2
+    venv.close()
+    with pytest.raises(ValueError, match="3 settings for the 2 worlds"):
+        make_vec_env(worlds, settings + settings[:1], n_envs=2, seed=0)
+    out = tmp_path / "two_worlds"
+    config = TrainConfig(scenario=[str(root), str(other)], timesteps=128, n_envs=2,
+                         eval_every=128, eval_episodes=2, hyperparameters=HYPER,
+                         env={"window": 6, "budget": 2, "cross_validate": False})
+    assert config.scenario == worlds and config.worlds == [str(root), str(other)]
+    record = train(config, out, progress=False)
+    assert record["train_range"] == [[0, 40], [0, 40]]
+    assert record["validation_range"] == [[40, 60], [40, 60]]
+    assert record["evaluations"] and record["env_steps"] >= 128
+    with pytest.raises(ValueError, match="multiples of the worlds"):
+        TrainConfig(scenario=worlds, n_envs=3)
+    with pytest.raises(ValueError, match="multiples of the worlds"):
+        TrainConfig(scenario=worlds, n_envs=2, eval_episodes=1)
+    with pytest.raises(ValueError, match="single training world"):
+        TrainConfig(scenario=worlds, imitate="adaptive-window")
+
+
 def test_bad_training_settings_are_refused(root):
     with pytest.raises(ValueError, match="unknown algorithm"):
         TrainConfig(algo="sac")

@@ -526,7 +526,9 @@ def build_parser() -> argparse.ArgumentParser:
         "10,000 env steps, from which --resume goes on with a stopped run).",
     )
     p.add_argument("--algo", default="maskable_ppo", help=ALGO_HELP)
-    p.add_argument("--scenario", default="large-shift", help="preset name or scenario dir")
+    p.add_argument("--scenario", default="large-shift",
+                   help="preset name or scenario dir; several, comma-separated, train on "
+                   "each world in turn (env k on world k mod W)")
     p.add_argument("--timesteps", type=int, default=20_000, help="env steps in all")
     p.add_argument("--seed", type=int, default=0, help="agent and env seed")
     p.add_argument("--out", type=Path, required=True, help="model path without .zip")
