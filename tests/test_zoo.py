@@ -77,7 +77,8 @@ def test_an_unknown_zoo_name_is_refused_with_the_known_ones(root, tmp_path, caps
 def _run(folder, seed, returns):
     model = folder / f"agent_s{seed}.zip"
     model.write_bytes(f"model of seed {seed}".encode())
-    record = {"config": {"algo": "ppo", "seed": seed, "scenario": "x",
+    record = {"config": {"algo": "ppo", "seed": seed,
+                         "scenario": "scenarios/x,scenarios/y",
                          "env": {"budget": 10, "window": 300, "observation": "v1"}},
               "env_steps": 1000, "evaluations": [{"timesteps": 100 * (k + 1), "mean_return": r}
                                                  for k, r in enumerate(returns)]}
@@ -98,6 +99,7 @@ def test_add_picks_the_best_mean_of_the_last_evaluations(tmp_path):
     assert zoo.describe("agent", zoo_dir).startswith("agent  ppo  observation v1  "
                                                      "query+pseudo-label  budget 10")
     assert "(seed 1, best of 3)" in zoo.describe("agent", zoo_dir)
+    assert "trained on x,y  1,000 env steps" in zoo.describe("agent", zoo_dir)  # two worlds
     with pytest.raises(ValueError, match="zoo name"):
         zoo.add("bad name", models, zoo_dir)
     with pytest.raises(FileNotFoundError, match="run record"):

@@ -57,7 +57,7 @@ def validation_score(record: dict) -> float:
 
 def describe(name: str, folder: Path = ZOO_DIR) -> str:
     """One line about a zoo model, its name first: algorithm, observation, actions, budget,
-    window, label cost, training scenario, env steps and the validation score (returns
+    window, label cost, training scenarios, env steps and the validation score (returns
     at that label cost) it was picked on."""
     from wsl_gym.envs.stream_labeling import StreamLabelingConfig
 
@@ -65,10 +65,11 @@ def describe(name: str, folder: Path = ZOO_DIR) -> str:
     config, env = record["config"], record["config"]["env"]
     actions = "query+pseudo-label" if env.get("allow_pseudo_label", True) else "query-only"
     picked = record.get("zoo", {})
+    worlds = ",".join(Path(world).name for world in config["scenario"].split(","))
     return (f"{name}  {config['algo']}  observation {env.get('observation', 'v0')}  {actions}  "
             f"budget {env.get('budget')}  window {env.get('window')}  "
             f"label cost {env.get('label_cost', StreamLabelingConfig.label_cost):g}  "
-            f"trained on {Path(config['scenario']).name}  {record['env_steps']:,} env steps  "
+            f"trained on {worlds}  {record['env_steps']:,} env steps  "
             f"validation {validation_score(record):.2f} (seed {config['seed']}, best of "
             f"{len(picked.get('candidates', [name]))})")
 
