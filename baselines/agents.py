@@ -505,11 +505,15 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
     saver.save(checkpoint=False)
     imitation = state.get("imitation")
     seconds = sum(p["seconds"] for p in state["parts"]) + (imitation or {}).get("seconds", 0)
+
+    def one_or_each(ranges: list) -> list:
+        return ranges[0] if len(ranges) == 1 else ranges
+
     record = {
         "config": asdict(config), "timesteps_planned": planned,
         # one world: its (start, stop); several: one (start, stop) per world, in order
-        **{key: list(ranges[0]) if len(splits) == 1 else [list(r) for r in ranges]
-           for key, ranges in zip(("train_range", "validation_range"), zip(*splits))},
+        "train_range": one_or_each([list(train) for train, _ in splits]),
+        "validation_range": one_or_each([list(val) for _, val in splits]),
         "train_seconds": seconds,
         "env_steps": int(model.num_timesteps),
         # training env steps per second of learn(): updates and evaluations included
