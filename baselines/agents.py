@@ -105,11 +105,12 @@ class TrainConfig:
         algorithm(self.algo)
         if not isinstance(self.scenario, str):  # a sequence of worlds: one string, as recorded
             object.__setattr__(self, "scenario", ",".join(map(str, self.scenario)))
-        if "" in self.worlds or self.n_envs % len(self.worlds) or (
-                self.eval_episodes % len(self.worlds)):
+        if "" in self.worlds:
+            raise ValueError(f"scenario {self.scenario!r} names an empty world")
+        if self.n_envs % len(self.worlds) or self.eval_episodes % len(self.worlds):
             raise ValueError(f"n_envs ({self.n_envs}) and eval_episodes "
                              f"({self.eval_episodes}) must be multiples of the worlds in "
-                             f"scenario {self.scenario!r} ({len(self.worlds)}), none empty")
+                             f"scenario {self.scenario!r} ({len(self.worlds)})")
         if self.imitate is not None:
             if len(self.worlds) > 1:
                 raise ValueError("imitate needs a single training world")

@@ -144,6 +144,8 @@ def test_each_env_plays_its_world_and_a_run_over_two_worlds_records_both(root, t
         TrainConfig(scenario=worlds, n_envs=3)
     with pytest.raises(ValueError, match="multiples of the worlds"):
         TrainConfig(scenario=worlds, n_envs=2, eval_episodes=1)
+    with pytest.raises(ValueError, match="empty world"):
+        TrainConfig(scenario=f"{root},", n_envs=2)
     with pytest.raises(ValueError, match="single training world"):
         TrainConfig(scenario=worlds, imitate="adaptive-window")
 
