@@ -45,7 +45,7 @@ from wsl_gym.envs import PacingShaping, SB3VecEnv, StreamLabelingVectorEnv
 
 __all__ = ["ALGORITHMS", "RUN_STATE", "TRAINING_LOCK", "ResumableCheckpoints", "TrainConfig",
            "algorithm", "checkpoint_folder", "checkpoints", "heldout_gains", "load_agent",
-           "make_vec_env", "resume_seed", "train"]
+           "make_vec_env", "resume_seed", "train", "validation_env"]
 
 ALGORITHMS = ("ppo", "a2c", "dqn", "maskable_ppo")
 """Names ``--algo`` takes: SB3's PPO, A2C, DQN and sb3-contrib's MaskablePPO."""
@@ -75,7 +75,9 @@ class TrainConfig:
     when > 1). ``train_share``: the first part of the stream that training windows come
     from; validation windows come from the rest. ``env``: settings of the env
     (:class:`~wsl_gym.envs.StreamLabelingConfig`; by default 300-frame windows, budget
-    10). ``eval_every`` / ``eval_episodes``: periodic evaluation on validation windows
+    10); with several ``budgets`` there, training episodes draw theirs and validation plays
+    each world at each budget alike (``eval_episodes`` a multiple of worlds x budgets).
+    ``eval_every`` / ``eval_episodes``: periodic evaluation on validation windows
     (env steps between evaluations, counted over all envs); ``checkpoint_every`` likewise.
     ``pace_shaping``: weight of :class:`~wsl_gym.envs.PacingShaping` on the training envs
     (0: the env's own reward; the validation envs are never shaped).
@@ -111,6 +113,10 @@ class TrainConfig:
             raise ValueError(f"n_envs ({self.n_envs}) and eval_episodes "
                              f"({self.eval_episodes}) must be multiples of the worlds in "
                              f"scenario {self.scenario!r} ({len(self.worlds)})")
+        if self.eval_episodes % (len(self.worlds) * len(self.validation_budgets)):
+            raise ValueError(f"eval_episodes ({self.eval_episodes}) must be a multiple of "
+                             f"the worlds ({len(self.worlds)}) x the budgets "
+                             f"{self.validation_budgets}")
         if self.imitate is not None:
             if len(self.worlds) > 1:
                 raise ValueError("imitate needs a single training world")
@@ -135,6 +141,12 @@ class TrainConfig:
     def worlds(self) -> list[str]:
         """The scenarios of ``scenario``, one per world."""
         return self.scenario.split(",")
+
+    @property
+    def validation_budgets(self) -> list[int | None]:
+        """The budgets validation plays each world at: the env's ``budgets``, or ``[None]``
+        (its one ``budget``)."""
+        return list(self.env.get("budgets") or [None])
 
 
 def _make_env(scenario: str, settings: dict, seed: int, threads: int, shaping: float):
@@ -450,6 +462,19 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True,
         claim.release(done=False)
 
 
+def validation_env(config: TrainConfig, ranges: list[tuple[int, int]], settings: dict
+                   ) -> VecEnv:
+    """The validation envs of a run, in this process: one per (budget, world) of
+    :attr:`TrainConfig.validation_budgets` x :attr:`TrainConfig.worlds`, on that world's
+    validation frame ``ranges``, so every world is played at every budget alike."""
+    budgets = config.validation_budgets
+    per_env = [{**settings, "stream_range": frames,
+                **({} if budget is None else {"budget": budget, "budgets": None})}
+               for budget in budgets for frames in ranges]
+    return make_vec_env(",".join(config.worlds * len(budgets)), per_env, len(per_env),
+                        10_000 + config.seed, config.threads, in_process=True)
+
+
 def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume: bool
            ) -> dict:
     state = _run_state(folder, config, resume)
@@ -462,9 +487,7 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
     envs = make_vec_env(config.scenario, [{**settings, "stream_range": train}
                                           for train, _ in splits],
                         config.n_envs, seed, config.threads, config.pace_shaping)
-    eval_env = make_vec_env(config.scenario, [{**settings, "stream_range": val}
-                                              for _, val in splits],
-                            len(splits), 10_000 + config.seed, config.threads, in_process=True)
+    eval_env = validation_env(config, [val for _, val in splits], settings)
     cls = algorithm(config.algo)
     if config.algo == "maskable_ppo":
         from sb3_contrib.common.maskable.callbacks import MaskableEvalCallback as Eval
@@ -593,7 +616,8 @@ def heldout_gains(model: str | Path, scenario: str | Path, trials: int, window: 
                   ) -> dict[int, list[float]]:
     """Held-out test mAP gain (points over the seed alone, Supervised, of the same trial)
     of each checkpoint of ``model`` (:func:`checkpoints`), per trial: each plays the
-    benchmark's episode of ``trials`` trials on ``scenario`` at its training budget, with
+    benchmark's episode of ``trials`` trials on ``scenario`` at its training budget (the
+    env's ``budget``; ``wsl-gym train --budget 10,40`` records the largest), with
     its training env settings, frames ``window`` at a time (None: whole streams)."""
     from baselines.benchmark import paper_policies
 

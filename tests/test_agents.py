@@ -26,6 +26,7 @@ from baselines.agents import (
     resume_seed,
     stream_split,
     train,
+    validation_env,
 )
 from baselines.benchmark import run_benchmark
 from baselines.evaluation import run_episode
@@ -148,6 +149,40 @@ def test_each_env_plays_its_world_and_a_run_over_two_worlds_records_both(root, t
         TrainConfig(scenario=f"{root},", n_envs=2)
     with pytest.raises(ValueError, match="single training world"):
         TrainConfig(scenario=worlds, imitate="adaptive-window")
+
+
+def test_a_run_over_several_budgets_validates_each_and_its_agent_sees_its_budget(
+        root, tmp_path, capsys):
+    """``--budget 1,3``: validation plays each world at each budget, the record keeps
+    both (and the largest as ``budget``), and the v2 agent acts at either budget."""
+    settings = {"window": 6, "budget": 3, "budgets": [1, 3], "cross_validate": False}
+    config = TrainConfig(scenario=str(root), eval_episodes=2, env=settings)
+    venv = validation_env(config, [(40, 60)], settings)
+    for _ in range(2):
+        venv.reset()
+        envs = [e.unwrapped for e in venv.venv.envs]
+        assert [(e.budget, e.config.stream_range) for e in envs] == [(1, (40, 60)),
+                                                                      (3, (40, 60))]
+    venv.close()
+    with pytest.raises(ValueError, match=r"multiple of the worlds \(1\) x the budgets \[1, 3\]"):
+        TrainConfig(scenario=str(root), eval_episodes=3, env=settings)
+    out = tmp_path / "budgets"
+    args = ["train", "--scenario", str(root), "--timesteps", "64", "--n-envs", "1",
+            "--eval-every", "64", "--eval-episodes", "2", "--window", "6", "--query-only",
+            "--observation", "v2", "--hyperparameters", json.dumps(HYPER), "--out", str(out)]
+    assert main([*args, "--budget", "1,3"]) == 0
+    record = json.loads(out.with_suffix(".json").read_text())
+    assert (record["config"]["env"]["budgets"], record["config"]["env"]["budget"]) == ([1, 3], 3)
+    assert record["observation_shape"] == [20] and record["evaluations"]
+    env = gym.make("wsl_gym/StreamLabeling-v2", scenario=root, window=6, cross_validate=False,
+                   allow_pseudo_label=False)
+    agent = load_agent(out.with_suffix(".zip"), env)
+    for budget in (1, 3):
+        row = run_episode(agent, env, seed=0, options={"budget": budget})
+        assert row["queries_used"] <= budget
+    assert main([*args, "--budget", "1,x"]) == 2
+    assert "--budget must be comma-separated integers >= 0 (found '1,x')" in \
+        capsys.readouterr().err
 
 
 def test_bad_training_settings_are_refused(root):

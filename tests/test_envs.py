@@ -348,3 +348,33 @@ def test_observation_v1_extends_v0_with_coverage_entries_as_a_replay_gives(root)
         if terminated:
             break
     assert len(added) > 3 and last_gain != 0.0 and (counts > 0).all()
+
+
+def test_budgets_draw_each_episode_s_budget_and_v2_shows_it(root):
+    """With ``budgets``, each episode's budget is one of them, drawn from the episode's
+    seed after its window (the same windows as without); ``options["budget"]`` still fixes
+    it; v2's last two entries are the budget and the queries left, / 100, after v1's 18."""
+    plain = make(root, observation="v1")
+    env = gym.make("wsl_gym/StreamLabeling-v2", scenario=root,
+                   **{**SETTINGS, "budgets": [2, 7]})
+    assert env.observation_space.shape == (20,)
+    drawn = set()
+    for seed in range(8):
+        obs, info = env.reset(seed=seed)
+        plain_obs, plain_info = plain.reset(seed=seed)
+        budget = env.unwrapped.budget
+        drawn.add(budget)
+        assert info["frame_index"] == plain_info["frame_index"]  # the same window
+        assert env.unwrapped.action_masks()[1] and info["budget_left"] == budget
+        np.testing.assert_allclose(obs[18:], [budget / 100, budget / 100])
+        np.testing.assert_array_equal(obs[:11], plain_obs[:11])
+        env.reset(seed=seed)
+        assert env.unwrapped.budget == budget  # the seed's draw
+    assert drawn == {2, 7}
+    obs, _ = env.reset(seed=0, options={"budget": 30})
+    assert env.unwrapped.budget == 30
+    obs, *_ = env.step(Action.QUERY)
+    np.testing.assert_allclose(obs[18:], [0.30, 0.29], atol=1e-6)
+    for bad in ([], [3, -1], [2.5]):
+        with pytest.raises(ValueError, match="budgets must be integers >= 0"):
+            make(root, budgets=bad)

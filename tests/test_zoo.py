@@ -100,6 +100,10 @@ def test_add_picks_the_best_mean_of_the_last_evaluations(tmp_path):
                                                      "query+pseudo-label  budget 10")
     assert "(seed 1, best of 3)" in zoo.describe("agent", zoo_dir)
     assert "trained on x,y  1,000 env steps" in zoo.describe("agent", zoo_dir)  # two worlds
+    record = json.loads(target.with_suffix(".json").read_text())
+    record["config"]["env"]["budgets"] = [10, 40]
+    target.with_suffix(".json").write_text(json.dumps(record))
+    assert "query+pseudo-label  budgets 10,40  window 300" in zoo.describe("agent", zoo_dir)
     with pytest.raises(ValueError, match="zoo name"):
         zoo.add("bad name", models, zoo_dir)
     with pytest.raises(FileNotFoundError, match="run record"):

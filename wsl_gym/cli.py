@@ -208,7 +208,10 @@ ALGO_HELP = "ppo, a2c, dqn or maskable_ppo (default; sb3-contrib, uses the actio
 
 
 def _env_settings(args: argparse.Namespace) -> dict:
-    return {"window": args.window, "budget": args.budget, "pseudo_label": args.pseudo_label,
+    budgets = _budgets(args.budget, "--budget")
+    several = {"budgets": budgets} if len(budgets) > 1 else {}
+    return {"window": args.window, "budget": max(budgets), **several,
+            "pseudo_label": args.pseudo_label,
             "cross_validate": not (args.no_civ or args.query_only),
             "allow_pseudo_label": not args.query_only, "observation": args.observation,
             "label_cost": args.label_cost, **_civ_rows_setting(args)}
@@ -351,10 +354,13 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
-def _budgets(text: str) -> list[int]:
-    budgets = [int(b) for b in text.split(",") if b.strip()]
+def _budgets(text: str, option: str = "--budgets") -> list[int]:
+    try:
+        budgets = [int(b) for b in text.split(",") if b.strip()]
+    except ValueError:
+        budgets = []
     if not budgets or min(budgets) < 0:
-        raise ValueError(f"--budgets must be comma-separated integers >= 0 (found {text!r})")
+        raise ValueError(f"{option} must be comma-separated integers >= 0 (found {text!r})")
     return budgets
 
 
@@ -389,16 +395,20 @@ def _benchmark_settings(args: argparse.Namespace) -> dict:
 
 def _add_env_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--window", type=int, default=300, help="frames per training episode")
-    p.add_argument("--budget", type=int, default=10, help="queries per training episode")
+    p.add_argument("--budget", default="10",
+                   help="queries per training episode, or several comma-separated (each "
+                   "episode draws one; held-out curves play the largest; pair with "
+                   "--observation v2, which shows the agent its budget)")
     p.add_argument("--pseudo-label", default="positives", choices=["positives", "all"],
                    help="what the pseudo-label action adds (default positives)")
     p.add_argument("--no-civ", action="store_true",
                    help="no CIV in the observation (faster; pseudo-labels then go unchecked)")
     p.add_argument("--query-only", action="store_true",
                    help="an AL agent: no pseudo-label action (masked) and no CIV")
-    p.add_argument("--observation", default="v0", choices=["v0", "v1"],
-                   help="the env's observation: v0 (11 entries) or v1 (18: with class "
-                   "coverage, novelty and pace; the -v1 ids)")
+    p.add_argument("--observation", default="v0", choices=["v0", "v1", "v2"],
+                   help="the env's observation: v0 (11 entries), v1 (18: with class "
+                   "coverage, novelty and pace; the -v1 ids) or v2 (20: v1's and the "
+                   "budget's size; the -v2 ids)")
     p.add_argument("--label-cost", type=float, default=0.1,
                    help="reward charged per query, in val mAP points (default 0.1; 0: the "
                    "benchmark's own objective, test mAP at a budget, whatever it costs)")

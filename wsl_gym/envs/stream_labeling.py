@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, replace
 from enum import IntEnum
+from numbers import Integral
 from pathlib import Path
 from typing import Any, Literal
 
@@ -39,7 +40,10 @@ class Action(IntEnum):
 class StreamLabelingConfig:
     """Every setting of :class:`StreamLabelingEnv`; ``gym.make(id, **kwargs)`` overrides.
 
-    ``budget``: queries per episode. ``label_cost``: reward charged per query.
+    ``budget``: queries per episode. ``budgets``: several budgets, one drawn per episode
+    (uniformly, from the episode's seed, after the window's start) in place of ``budget``,
+    for one agent over many budgets (``observation="v2"`` shows it the budget);
+    ``reset``'s ``options["budget"]`` still fixes one. ``label_cost``: reward charged per query.
     ``reward_scale``: multiplies the val mAP gain (100: reward in mAP points).
     ``pseudo_label``: ``"positives"`` adds only the confident detections (the paper's SS
     positives-only), ``"all"`` also the frame's background RoIs as negatives (SS baseline).
@@ -67,12 +71,14 @@ class StreamLabelingConfig:
     images: the cache grows by GBs). ``device``: where CIV's feature extractor, the kernel rows and
     the detector's products over many frames run (``"cpu"``, or ``"cuda"`` where torch has
     a GPU; results move in the last bits across devices). ``observation``: ``"v0"`` (11
-    entries) or ``"v1"`` (those and 7 of class coverage, novelty and pace), what the ids
-    ``-v0`` and ``-v1`` set. ``detector``, ``civ``: their configs (or dicts of their
+    entries), ``"v1"`` (those and 7 of class coverage, novelty and pace) or ``"v2"`` (v1's
+    and 2 of the budget's size), what the ids ``-v0``, ``-v1`` and ``-v2`` set.
+    ``detector``, ``civ``: their configs (or dicts of their
     fields, as JSON settings give them).
     """
 
     budget: int = 20
+    budgets: tuple[int, ...] | None = None
     label_cost: float = 0.1
     reward_scale: float = 100.0
     pseudo_label: Literal["positives", "all"] = "positives"
@@ -86,13 +92,19 @@ class StreamLabelingConfig:
     report_test: bool = True
     civ_rows_on_disk: bool = False
     device: str = "cpu"
-    observation: Literal["v0", "v1"] = "v0"
+    observation: Literal["v0", "v1", "v2"] = "v0"
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     civ: CIVConfig = field(default_factory=CIVConfig)
 
     def __post_init__(self) -> None:
         if self.budget < 0:
             raise ValueError(f"budget must be >= 0 (found {self.budget})")
+        if self.budgets is not None:
+            object.__setattr__(self, "budgets", tuple(self.budgets))  # JSON gives a list
+            if not self.budgets or not all(isinstance(b, Integral) and b >= 0
+                                           for b in self.budgets):
+                raise ValueError(f"budgets must be integers >= 0, at least one (found "
+                                 f"{self.budgets})")
         if self.retrain_every < 1:
             raise ValueError(f"retrain_every must be >= 1 (found {self.retrain_every})")
         if self.pseudo_label not in ("positives", "all"):
@@ -131,12 +143,16 @@ OBSERVATION_NAMES = (
 V1_NAMES = ("top_class_labels", "top5_class_labels", "classes_covered", "novelty_added",
             "last_gain", "budget_pace", "to_retrain")
 """The entries ``observation="v1"`` adds after v0's (see :class:`StreamLabelingEnv`)."""
+V2_NAMES = ("budget_size", "queries_left")
+"""The entries ``observation="v2"`` adds after v1's."""
 _V0_LOW = [-2, -2, 0, 0, 0, 0, 0, 0, 0, 0, 0]
 _V0_HIGH = [2, 2, 1, 1, 2, 1, 1, 1, 1, 1, 1]
 OBSERVATIONS = {
     "v0": (np.array(_V0_LOW, np.float32), np.array(_V0_HIGH, np.float32)),
     "v1": (np.array(_V0_LOW + [0, 0, 0, 0, -1, -1, 0], np.float32),
            np.array(_V0_HIGH + [1] * len(V1_NAMES), np.float32)),
+    "v2": (np.array(_V0_LOW + [0, 0, 0, 0, -1, -1, 0] + [0, 0], np.float32),
+           np.array(_V0_HIGH + [1] * (len(V1_NAMES) + len(V2_NAMES)), np.float32)),
 }
 """``observation`` setting -> the observation's (low, high) bounds."""
 MAX_CONFIDENT = 10
@@ -145,6 +161,9 @@ LABELS_SCALE = 10
 plenty at the budgets of the paper (5-80 queries)."""
 GAIN_SCALE = 10
 """v1's ``last_gain`` is the mAP gain times this, clipped to [-1, 1] (0.1 mAP is large)."""
+BUDGET_SCALE = 100
+"""v2's budget entries are query counts divided by this (and clipped to 1): the paper's
+budgets are 5-80 queries."""
 RENDER_WIDTH = 480
 """``render`` upscales frames by an integer factor to at least this width."""
 RENDER_DETECTIONS = 5
@@ -199,6 +218,14 @@ class StreamLabelingEnv(gym.Env):
     16    budget_pace         budget used / budget - progress: > 0 ahead of an even
                               pace ([-1, 1]; 0 with a zero budget)
     17    to_retrain          frames left before the next retrain / retrain_every
+    ====  ==================  =========================================================
+
+    **Observation v2** (``observation="v2"``, the ``-v2`` ids) ``Box(20,)``: v1's 18, then
+    the budget's size, which v0 and v1 show only as shares (for an agent over ``budgets``):
+
+    ====  ==================  =========================================================
+    18    budget_size         this episode's budget / 100, clipped ([0, 1])
+    19    queries_left        queries left / 100, clipped ([0, 1])
     ====  ==================  =========================================================
 
     **Reward** at each retrain (every ``retrain_every`` frames and at the episode's end,
@@ -317,8 +344,10 @@ class StreamLabelingEnv(gym.Env):
         if unknown:
             raise ValueError(f"unknown reset options {unknown}; known: "
                              f"{['start', *EPISODE_SETTINGS]}")
-        self._episode = replace(self.config, **{k: options[k] for k in EPISODE_SETTINGS
-                                                if k in options})
+        episode = {k: options[k] for k in EPISODE_SETTINGS if k in options}
+        if self.config.budgets is not None and "budget" not in options:
+            episode["budget"] = int(self.np_random.choice(self.config.budgets))
+        self._episode = replace(self.config, **episode)
         self._frames = np.arange(start, start + length)
         self._t = 0
         self.detector = self.seed_detector.copy()
@@ -373,8 +402,10 @@ class StreamLabelingEnv(gym.Env):
             float(not confident.any()), novelty, since / length,
             (budget - self._queries) / budget if budget else 0.0, self._t / length,
         ]
-        if self.config.observation == "v1":
+        if self.config.observation in ("v1", "v2"):
             obs += self._coverage_entries(det, x)
+        if self.config.observation == "v2":
+            obs += [budget / BUDGET_SCALE, (budget - self._queries) / BUDGET_SCALE]
         self._obs = np.clip(np.array(obs, dtype=np.float32), self._low, self._high)
 
     def _coverage_entries(self, det: Detections, x: np.ndarray) -> list[float]:

@@ -66,8 +66,10 @@ def describe(name: str, folder: Path = ZOO_DIR) -> str:
     actions = "query+pseudo-label" if env.get("allow_pseudo_label", True) else "query-only"
     picked = record.get("zoo", {})
     worlds = ",".join(Path(world).name for world in config["scenario"].split(","))
+    budget = (f"budgets {','.join(map(str, env['budgets']))}" if env.get("budgets")
+              else f"budget {env.get('budget')}")
     return (f"{name}  {config['algo']}  observation {env.get('observation', 'v0')}  {actions}  "
-            f"budget {env.get('budget')}  window {env.get('window')}  "
+            f"{budget}  window {env.get('window')}  "
             f"label cost {env.get('label_cost', StreamLabelingConfig.label_cost):g}  "
             f"trained on {worlds}  {record['env_steps']:,} env steps  "
             f"validation {validation_score(record):.2f} (seed {config['seed']}, best of "
