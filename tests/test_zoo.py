@@ -13,8 +13,6 @@ from baselines.agents import load_agent
 from wsl_gym import zoo
 from wsl_gym.cli import main
 
-ENV_IDS = {"v0": "wsl_gym/StreamLabeling-v0", "v1": "wsl_gym/StreamLabeling-v1"}
-
 
 @pytest.fixture(scope="module")
 def root(tiny_features):
@@ -37,7 +35,7 @@ def test_the_zoo_ships_models_with_their_run_records():
 @pytest.mark.parametrize("name", zoo.names())
 def test_every_zoo_model_acts_in_its_env(name, root):
     config = json.loads(zoo.path(name).with_suffix(".json").read_text())["config"]["env"]
-    env = gym.make(ENV_IDS[config["observation"]], scenario=root, window=20,
+    env = gym.make(f"wsl_gym/StreamLabeling-{config['observation']}", scenario=root, window=20,
                    budget=config["budget"], cross_validate=False,
                    allow_pseudo_label=config["allow_pseudo_label"])
     agent = load_agent(f"zoo:{name}", env)
