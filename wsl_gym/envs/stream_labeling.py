@@ -101,8 +101,8 @@ class StreamLabelingConfig:
             raise ValueError(f"budget must be >= 0 (found {self.budget})")
         if self.budgets is not None:
             object.__setattr__(self, "budgets", tuple(self.budgets))  # JSON gives a list
-            if not self.budgets or not all(isinstance(b, Integral) and b >= 0
-                                           for b in self.budgets):
+            if not self.budgets or not all(isinstance(b, Integral) and not isinstance(b, bool)
+                                           and b >= 0 for b in self.budgets):
                 raise ValueError(f"budgets must be integers >= 0, at least one (found "
                                  f"{self.budgets})")
         if self.retrain_every < 1:
@@ -147,12 +147,12 @@ V2_NAMES = ("budget_size", "queries_left")
 """The entries ``observation="v2"`` adds after v1's."""
 _V0_LOW = [-2, -2, 0, 0, 0, 0, 0, 0, 0, 0, 0]
 _V0_HIGH = [2, 2, 1, 1, 2, 1, 1, 1, 1, 1, 1]
+_V1_LOW, _V1_HIGH = _V0_LOW + [0, 0, 0, 0, -1, -1, 0], _V0_HIGH + [1] * len(V1_NAMES)
 OBSERVATIONS = {
     "v0": (np.array(_V0_LOW, np.float32), np.array(_V0_HIGH, np.float32)),
-    "v1": (np.array(_V0_LOW + [0, 0, 0, 0, -1, -1, 0], np.float32),
-           np.array(_V0_HIGH + [1] * len(V1_NAMES), np.float32)),
-    "v2": (np.array(_V0_LOW + [0, 0, 0, 0, -1, -1, 0] + [0, 0], np.float32),
-           np.array(_V0_HIGH + [1] * (len(V1_NAMES) + len(V2_NAMES)), np.float32)),
+    "v1": (np.array(_V1_LOW, np.float32), np.array(_V1_HIGH, np.float32)),
+    "v2": (np.array(_V1_LOW + [0] * len(V2_NAMES), np.float32),
+           np.array(_V1_HIGH + [1] * len(V2_NAMES), np.float32)),
 }
 """``observation`` setting -> the observation's (low, high) bounds."""
 MAX_CONFIDENT = 10
