@@ -17,6 +17,7 @@ import io
 import json
 import os
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -520,7 +521,12 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
     if isinstance(envs, CachedActionMasks) and config.n_envs > 1:  # the workers have the
         torch.set_num_threads(1)  # cores; the policy's small products are fast on one
     try:
-        model.learn(config.timesteps - done, callback=callbacks, reset_num_timesteps=not last)
+        with warnings.catch_warnings():
+            # one world over several budgets validates on envs of another vector-env type
+            # than its training envs': harmless, nothing (no VecNormalize) is synced
+            warnings.filterwarnings("ignore", "Training and eval env are not of the same type")
+            model.learn(config.timesteps - done, callback=callbacks,
+                        reset_num_timesteps=not last)
     finally:
         torch.set_num_threads(threads)
         envs.close()

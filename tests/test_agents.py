@@ -152,7 +152,7 @@ def test_each_env_plays_its_world_and_a_run_over_two_worlds_records_both(root, t
 
 
 def test_a_run_over_several_budgets_validates_each_and_its_agent_sees_its_budget(
-        root, tmp_path, capsys):
+        root, tmp_path, capsys, recwarn):
     """``--budget 1,3``: validation plays each world at each budget, the record keeps
     both (and the largest as ``budget``), and the v2 agent acts at either budget."""
     settings = {"window": 6, "budget": 3, "budgets": [1, 3], "cross_validate": False}
@@ -171,6 +171,7 @@ def test_a_run_over_several_budgets_validates_each_and_its_agent_sees_its_budget
             "--eval-every", "64", "--eval-episodes", "2", "--window", "6", "--query-only",
             "--observation", "v2", "--hyperparameters", json.dumps(HYPER), "--out", str(out)]
     assert main([*args, "--budget", "1,3"]) == 0
+    assert not [w for w in recwarn if "not of the same type" in str(w.message)]
     record = json.loads(out.with_suffix(".json").read_text())
     assert (record["config"]["env"]["budgets"], record["config"]["env"]["budget"]) == ([1, 3], 3)
     assert record["observation_shape"] == [20] and record["evaluations"]
