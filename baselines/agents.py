@@ -26,6 +26,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.vec_env import (
@@ -514,6 +515,8 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
         if config.imitate:
             state["imitation"] = _imitate(model, config, {**settings,
                                                           "stream_range": splits[0][0]})
+    model.set_logger(Logger(folder=None, output_formats=[]))  # SB3's default one makes
+    # an empty /tmp/SB3-<time> folder per run; nothing here reads its records
     planned, why = planned_timesteps(model, config.timesteps, done)
     if planned != config.timesteps:
         print(f"training {planned} env steps, not {config.timesteps}: {why}", flush=True)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import tempfile
 from dataclasses import replace
 
 import gymnasium as gym
@@ -195,12 +196,17 @@ def test_bad_training_settings_are_refused(root):
 
 
 @pytest.mark.parametrize("algo", ["ppo", "a2c", "dqn"])
-def test_every_algorithm_trains(algo, root, tmp_path):
+def test_every_algorithm_trains(algo, root, tmp_path, monkeypatch):
     hyper = {"ppo": HYPER, "a2c": {"n_steps": 8}, "dqn": {"learning_starts": 16}}[algo]
     config = TrainConfig(algo=algo, scenario=str(root), timesteps=70, n_envs=1,
                          env={"window": 20, "budget": 3, "cross_validate": False},
                          eval_every=64, eval_episodes=1, hyperparameters=hyper)
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
     record = train(config, tmp_path / algo, progress=False)
+    assert not list(scratch.glob("SB3-*"))  # SB3's default logger leaves a folder per run
     # SB3 rounds up to whole rollouts (64 steps for this PPO, 8 for A2C, train_freq 4 for
     # DQN): what train announced is what SB3 ran
     assert record["env_steps"] == record["timesteps_planned"] == {"ppo": 128, "a2c": 72,
