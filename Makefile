@@ -17,7 +17,7 @@ $(VENV)/.installed: $(BIN)/python pyproject.toml
 	touch $@
 
 $(VENV)/.installed-dev: $(BIN)/python pyproject.toml Makefile
-	$(BIN)/pip install --quiet --no-compile -e ".[dev,distributed]"
+	$(BIN)/pip install --quiet --no-compile -e ".[dev,distributed,tensorboard]"
 	touch $@
 
 demo: $(VENV)/.installed
