@@ -2,7 +2,7 @@ PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test lint clean
+.PHONY: demo test lint docs clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -11,6 +11,9 @@ $(BIN)/python:
 # pip would byte-compile every installed file (78 s of a 123 s install here); instead the
 # runs below compile what they import, once, even where PYTHONDONTWRITEBYTECODE is set
 COMPILING := env -u PYTHONDONTWRITEBYTECODE
+
+# the documentation site, into build/site; --strict: a broken link or reference fails
+MKDOCS := NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
 
 $(VENV)/.installed: $(BIN)/python pyproject.toml
 	$(BIN)/pip install --quiet --no-compile -e .
@@ -25,7 +28,11 @@ demo: $(VENV)/.installed
 
 test: $(VENV)/.installed-dev
 	$(BIN)/ruff check wsl_gym baselines tests benchmarks
+	$(MKDOCS)
 	$(COMPILING) $(BIN)/python -m pytest
+
+docs: $(VENV)/.installed-dev
+	$(MKDOCS)
 
 lint: $(VENV)/.installed-dev
 	$(BIN)/ruff check wsl_gym baselines tests benchmarks
