@@ -5,7 +5,8 @@
 on *validation* streams (windows of the rest, never trained on), keeps checkpoints and
 writes ``<out>.zip`` (the SB3 model) and ``<out>.json`` (the run's config, training time,
 env steps and evaluations). A run stopped part-way goes on from its last checkpoint with
-``train(config, out, resume=True)``. ``load_agent(path, env)`` gives the model back behind the
+``train(config, out, resume=True)``; ``train(config, out, tensorboard=DIR)`` also writes
+SB3's TensorBoard logs. ``load_agent(path, env)`` gives the model back behind the
 baseline policies' interface (:class:`~baselines.evaluation.SB3Agent`), so one evaluation
 loop runs both; it refuses a model whose observation or action space differs from the
 env's.
@@ -38,16 +39,17 @@ from stable_baselines3.common.vec_env import (
 )
 
 import wsl_gym
-from baselines.evaluation import SB3Agent, run_episode, run_record
+from baselines.evaluation import SB3Agent, model_algo, run_episode, run_record
 from wsl_gym import zoo
 from wsl_gym._fork import main_not_reimported
 from wsl_gym._io import Claim, atomic_write_bytes, atomic_write_json
 from wsl_gym._progress import progress_bar
 from wsl_gym.envs import PacingShaping, SB3VecEnv, StreamLabelingVectorEnv
 
-__all__ = ["ALGORITHMS", "RUN_STATE", "TRAINING_LOCK", "ResumableCheckpoints", "TrainConfig",
-           "algorithm", "checkpoint_folder", "checkpoints", "heldout_gains", "load_agent",
-           "make_vec_env", "resume_seed", "train", "validation_env"]
+__all__ = ["ALGORITHMS", "ENV_FIGURES", "RUN_STATE", "TRAINING_LOCK", "EnvFigures",
+           "ResumableCheckpoints", "TrainConfig", "algorithm", "checkpoint_folder",
+           "checkpoints", "heldout_gains", "load_agent", "make_vec_env", "resume_seed", "train",
+           "validation_env"]
 
 ALGORITHMS = ("ppo", "a2c", "dqn", "maskable_ppo")
 """Names ``--algo`` takes: SB3's PPO, A2C, DQN and sb3-contrib's MaskablePPO."""
@@ -248,6 +250,36 @@ class _ProgressBar(BaseCallback):
         self.bar.close()
 
 
+ENV_FIGURES = ("map_val", "queries_used", "pseudo_labeled")
+"""The env's ``info`` entries :class:`EnvFigures` logs at each training episode's end."""
+
+
+class EnvFigures(BaseCallback):
+    """Records each finished training episode's :data:`ENV_FIGURES` as ``env/<name>`` in
+    SB3's logger, the mean over the episodes since its last dump (beside SB3's own
+    ``rollout/ep_rew_mean``)."""
+
+    def _on_step(self) -> bool:
+        for done, info in zip(self.locals["dones"], self.locals["infos"], strict=True):
+            if done:
+                for name in ENV_FIGURES:
+                    self.logger.record_mean(f"env/{name}", info[name])
+        return True
+
+
+TENSORBOARD_HINT = "pip install 'wsl-gym[tensorboard]'"
+
+
+def _import_tensorboard() -> None:
+    """Import TensorBoard, SB3's writer of its logs; an ImportError (``name="tensorboard"``)
+    with the install command when it is missing."""
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError as error:
+        raise ImportError(f"--tensorboard needs TensorBoard: {TENSORBOARD_HINT}",
+                          name="tensorboard") from error
+
+
 def acts_greedily(cls: type) -> bool:
     """True for value-based algorithms (DQN): their non-deterministic actions are
     epsilon-greedy exploration drawn from numpy's global generator, not a policy to sample,
@@ -438,14 +470,22 @@ def _restore_evaluations(evaluation: EvalCallback, checkpoint: dict, n_calls: in
 
 
 def train(config: TrainConfig, out: str | Path, progress: bool = True,
-          resume: bool = False) -> dict:
+          resume: bool = False, tensorboard: str | Path | None = None) -> dict:
     """Train ``config`` and write ``<out>.zip``, ``<out>.json`` and ``<out>_checkpoints/``
     (checkpoints, :data:`RUN_STATE` and SB3's ``evaluations.npz``); returns the JSON's
     content. With ``resume``, a run of the same settings stopped part-way goes on from its
     last checkpoint to ``config.timesteps`` (which may differ from the first part's); the
     episodes in flight restart, and the steps after that checkpoint are trained again.
     The record's ``parts`` list the starts, ``train_seconds`` sums the training kept. A
-    second process training the same ``out`` at once is refused (:data:`TRAINING_LOCK`)."""
+    second process training the same ``out`` at once is refused (:data:`TRAINING_LOCK`).
+    With ``tensorboard``, SB3 writes its TensorBoard logs (``rollout/``, ``train/``,
+    ``eval/``, and :class:`EnvFigures`' ``env/``) into ``<tensorboard>/<out name>_<run>``
+    (a resumed run goes on in its latest one; the record's ``tensorboard`` names it);
+    without, SB3's logger has no outputs (its default would leave an empty
+    /tmp/SB3-<time> folder). Logging is no training setting: a run may resume with or
+    without it."""
+    if tensorboard is not None:
+        _import_tensorboard()  # before any work: the hint, not a late traceback
     out = Path(out).with_suffix("")
     out.parent.mkdir(parents=True, exist_ok=True)
     folder = checkpoint_folder(out)
@@ -459,7 +499,7 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True,
         raise BlockingIOError(f"{out} is being trained by another process (it holds "
                               f"{folder / TRAINING_LOCK})")
     try:
-        return _train(config, out, folder, progress, resume)
+        return _train(config, out, folder, progress, resume, tensorboard)
     finally:
         claim.release(done=False)
 
@@ -477,8 +517,8 @@ def validation_env(config: TrainConfig, ranges: list[tuple[int, int]], settings:
                         10_000 + config.seed, config.threads, in_process=True)
 
 
-def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume: bool
-           ) -> dict:
+def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume: bool,
+           tensorboard: str | Path | None) -> dict:
     state = _run_state(folder, config, resume)
     last = state["checkpoints"][-1] if state["checkpoints"] else None
     done = last["steps"] if last else 0
@@ -515,8 +555,11 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
         if config.imitate:
             state["imitation"] = _imitate(model, config, {**settings,
                                                           "stream_range": splits[0][0]})
-    model.set_logger(Logger(folder=None, output_formats=[]))  # SB3's default one makes
-    # an empty /tmp/SB3-<time> folder per run; nothing here reads its records
+    if tensorboard is None:  # SB3's default logger makes an empty /tmp/SB3-<time> folder
+        model.set_logger(Logger(folder=None, output_formats=[]))  # per run
+    else:  # SB3 makes its logger at learn(): tensorboard output only (verbose 0)
+        model.tensorboard_log = str(tensorboard)
+        callbacks.append(EnvFigures())
     planned, why = planned_timesteps(model, config.timesteps, done)
     if planned != config.timesteps:
         print(f"training {planned} env steps, not {config.timesteps}: {why}", flush=True)
@@ -529,7 +572,7 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
             # than its training envs': harmless, nothing (no VecNormalize) is synced
             warnings.filterwarnings("ignore", "Training and eval env are not of the same type")
             model.learn(config.timesteps - done, callback=callbacks,
-                        reset_num_timesteps=not last)
+                        reset_num_timesteps=not last, tb_log_name=out.name)
     finally:
         torch.set_num_threads(threads)
         envs.close()
@@ -559,6 +602,8 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
     }
     if imitation:
         record["imitation"] = imitation
+    if tensorboard is not None:
+        record["tensorboard"] = model.logger.get_dir()
     atomic_write_json(out.with_suffix(".json"), record)
     return record
 
@@ -590,14 +635,7 @@ def load_agent(path: str | Path, env: gym.Env | None = None,
     :func:`acts_greedily`). With ``env``, a model trained on other observation or action
     spaces is refused. ``zoo:NAME`` loads a model of the package's zoo (:mod:`wsl_gym.zoo`)."""
     path = Path(zoo.resolve(str(path)))
-    if not path.exists():
-        raise FileNotFoundError(f"no model at {path}")
-    meta = run_record(path)
-    algo = meta.get("config", {}).get("algo")
-    if algo is None:
-        raise ValueError(f"{path.with_suffix('.json')} is missing or has no config.algo: "
-                         f"cannot tell which algorithm saved {path}")
-    model = algorithm(algo).load(path, device="cpu")
+    model = algorithm(model_algo(path)).load(path, device="cpu")
     if env is not None:
         for what in ("observation_space", "action_space"):
             theirs, ours = getattr(model, what), getattr(env, what)
@@ -605,7 +643,8 @@ def load_agent(path: str | Path, env: gym.Env | None = None,
                     isinstance(ours, gym.spaces.Discrete) and theirs.n != ours.n):
                 raise ValueError(f"model {path} was trained on the {what} {theirs}, this env "
                                  f"has {ours}: it cannot act here")
-    return SB3Agent(model, name=path.stem, trained_with=meta["config"].get("env", {}),
+    trained_with = run_record(path)["config"].get("env", {})
+    return SB3Agent(model, name=path.stem, trained_with=trained_with,
                     deterministic=deterministic or acts_greedily(type(model)))
 
 

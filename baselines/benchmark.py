@@ -4,10 +4,13 @@
 per trial) with :func:`baselines.evaluation.run_episode`, in parallel over processes, and
 writes ``results.json``, ``results.csv``, ``table1.md`` and the figures
 (:mod:`baselines.plots`) into ``out``. A policy may also be a trained model (the path of
-its SB3 ``.zip``, see :mod:`baselines.agents`): its rows are named ``<algo>:<model>`` and
-join those of the paper's policies. Trial ``t`` fits its seed model with detector seed
-``t`` (Nyström centres, Minibootstrap order: the paper's trials), resets its episodes with
-seed ``t`` and seeds its policies with ``t``, so a rerun gives the same numbers. Jobs run
+its SB3 ``.zip``, see :mod:`baselines.agents`), whose rows are named ``<algo>:<model>``, or
+a policy of your own (:func:`policy_factory`: an import path ``module:attr`` or an entry
+point of :data:`ENTRY_POINT_GROUP`), whose rows are named as it was given; both join the
+rows of the paper's policies. Every policy is checked before any work. Trial ``t`` fits
+its seed model with detector seed ``t`` (Nyström centres, Minibootstrap order: the paper's
+trials), resets its episodes with seed ``t`` and seeds its policies with ``t``, so a rerun
+gives the same numbers. Jobs run
 in trial order and each worker keeps one env (its feature banks are large). The workers are
 processes of a pool on this machine (engine ``"process"``) or Ray actors, one process each,
 on a local Ray or a cluster (engine ``"ray"``, the ``[distributed]`` extra); only the
@@ -17,19 +20,23 @@ executor differs, so both write the same rows and resume the same way.
 from __future__ import annotations
 
 import csv
+import importlib
+import inspect
 import io
 import json
 import multiprocessing
 import os
+import sys
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
-from baselines.evaluation import run_episode, run_record
+from baselines.evaluation import model_algo, run_episode, run_record
 from baselines.policies import (
     AdaptiveWindow,
     CoinFlip,
@@ -48,7 +55,9 @@ from wsl_gym._io import atomic_write_bytes, atomic_write_json
 from wsl_gym._progress import progress_bar
 from wsl_gym.envs.assets import seed_cache_budget, seed_cache_bytes
 
-__all__ = ["AL_POLICIES", "ENGINES", "paper_policies", "run_benchmark", "table1"]
+__all__ = ["AL_POLICIES", "ENGINES", "ENTRY_POINT_GROUP", "check_policies",
+           "entry_point_policies", "make_policy", "paper_policies", "policy_factory",
+           "run_benchmark", "table1"]
 
 ENGINES = ("process", "ray")
 """Where the episodes run: a process pool on this machine, or Ray actors."""
@@ -82,6 +91,119 @@ def paper_policies() -> dict[str, tuple[Callable[[int], Policy], bool]]:
     return out
 
 
+ENTRY_POINT_GROUP = "wsl_gym.policies"
+"""The entry-point group where installed packages register policies: the entry point's
+name is the policy's name in ``--policies``, its object a policy class or factory
+(:func:`policy_factory`). In a package's pyproject.toml::
+
+    [project.entry-points."wsl_gym.policies"]
+    every-kth = "my_package.policies:EveryKth"
+"""
+
+
+def entry_point_policies() -> dict[str, metadata.EntryPoint]:
+    """The policies of :data:`ENTRY_POINT_GROUP`, by name (the first of equal names)."""
+    found: dict[str, metadata.EntryPoint] = {}
+    for entry in metadata.entry_points(group=ENTRY_POINT_GROUP):
+        found.setdefault(entry.name, entry)
+    return found
+
+
+def policy_factory(name: str) -> Callable[[int], Policy]:
+    """The factory of trial of the policy ``name`` (not a trained model): a paper policy
+    (:func:`paper_policies`), else the entry point ``name`` of :data:`ENTRY_POINT_GROUP`,
+    else the import path ``module:attr`` (``attr`` may be dotted). An entry point's or
+    import path's object is a policy class or a factory of one, called for trial ``t``
+    with ``seed=t`` when it takes a ``seed`` argument, else with ``t`` when it takes one
+    required argument, else with none. Worker processes resolve ``name`` again, so it
+    must import there too (the pool's workers get this process's ``sys.path``)."""
+    paper = paper_policies()
+    if name in paper:
+        return paper[name][0]
+    installed = entry_point_policies()
+    if name in installed:
+        try:
+            make = installed[name].load()
+        except Exception as error:  # whatever the package's import raises
+            raise ValueError(f"--policies {name!r}: entry point {installed[name].value!r} of "
+                             f"{ENTRY_POINT_GROUP} cannot be loaded ({error})") from error
+    elif ":" in name:
+        make = _imported(name)
+    else:
+        raise ValueError(f"unknown policies {[name]}; known: {sorted(paper)}, the entry "
+                         f"points of {ENTRY_POINT_GROUP} ({sorted(installed) or 'none'}), "
+                         f"an import path module:attr of a Policy class or factory, or the "
+                         f"path of a trained model (.zip)")
+    return _trial_factory(name, make)
+
+
+def _imported(path: str) -> object:
+    """The object of the import path ``module:attr``."""
+    module, _, attr = path.partition(":")
+    try:
+        found = importlib.import_module(module)
+    except Exception as error:  # ImportError, or whatever the module's code raises
+        raise ValueError(f"--policies {path!r}: module {module!r} cannot be imported "
+                         f"({error})") from error
+    for part in attr.split("."):
+        try:
+            found = getattr(found, part)
+        except AttributeError:
+            raise ValueError(f"--policies {path!r}: module {module!r} has no attribute "
+                             f"{attr!r}") from None
+    return found
+
+
+def _trial_factory(name: str, make: object) -> Callable[[int], Policy]:
+    """``make`` (a policy class or factory) as a factory of trial (:func:`policy_factory`)."""
+    if not callable(make):
+        raise ValueError(f"--policies {name!r}: {make!r} is not a policy class or factory")
+    params = inspect.signature(make).parameters
+    named = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    if "seed" in params and params["seed"].kind in named:
+        return lambda t: make(seed=t)
+    required = [p for p in params.values() if p.default is p.empty
+                and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
+    if len(required) > 1 or any(p.kind is p.KEYWORD_ONLY for p in required):
+        raise ValueError(f"--policies {name!r}: {make!r} needs the arguments "
+                         f"{[p.name for p in required]}; a policy factory takes none, one "
+                         f"(the trial seed) or seed=")
+    return (lambda t: make(t)) if required else (lambda t: make())
+
+
+def make_policy(name: str, trial: int) -> Policy:
+    """The policy ``name`` (:func:`policy_factory`) of trial ``trial``, refused unless it has
+    the :class:`~baselines.policies.Policy` methods."""
+    policy = policy_factory(name)(trial)
+    missing = [method for method in ("reset", "predict", "episode_options")
+               if not callable(getattr(policy, method, None))]
+    if missing:
+        raise ValueError(f"--policies {name!r}: {policy!r} is not a policy (no callable "
+                         f"{', '.join(missing)}; see baselines.policies.Policy)")
+    return policy
+
+
+def check_policies(policies: Sequence[str] | None) -> dict[str, bool]:
+    """Each policy of a run (every paper policy when ``policies`` is None; ``zoo:NAME``
+    as its model's path), paper policies first, -> whether it uses a budget (only paper
+    policies can be budget-free). Each is checked, before any work: a model needs its run
+    record, any other name is built for trial 0 (:func:`make_policy`)."""
+    paper = {name: budgeted for name, (_, budgeted) in paper_policies().items()}
+    if policies is None:
+        return paper
+    policies = [zoo.resolve(name) for name in policies]
+    chosen = {name: budgeted for name, budgeted in paper.items() if name in policies}
+    for name in policies:
+        if name in paper:
+            continue
+        if is_model(name):
+            model_algo(name)
+        else:
+            make_policy(name, 0)
+        chosen[name] = True
+    return chosen
+
+
 _ENVS: dict = {}
 
 
@@ -90,6 +212,13 @@ def _set_threads(threads: int) -> None:
     import torch
 
     torch.set_num_threads(threads)
+
+
+def _init_worker(threads: int, path: list[str]) -> None:
+    """Pool worker initialiser: :func:`_set_threads`, and the entries of the caller's
+    ``sys.path`` (``path``) the worker lacks, so that the policies it imports import here."""
+    _set_threads(threads)
+    sys.path[:0] = [entry for entry in path if entry not in sys.path]
 
 
 def is_model(policy: str) -> bool:
@@ -132,7 +261,7 @@ def _episode(job: tuple) -> dict:
 
         policy = load_agent(name, _ENVS[key])
     else:
-        policy = paper_policies()[name][0](trial)
+        policy = make_policy(name, trial)
     # one env per worker (its feature banks are large), set per episode; only SS
     # policies read CIV, so the others run without it
     options = {"budget": budget, **policy.episode_options()}
@@ -146,14 +275,14 @@ def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequenc
                   out: str | Path, jobs: int = 2, settings: dict | None = None,
                   policies: Sequence[str] | None = None, progress: bool = True,
                   engine: str = "process", address: str | None = None) -> list[dict]:
-    """Run every policy (or those named in ``policies``: paper policies, model paths or
-    ``zoo:NAME``, :mod:`wsl_gym.zoo`) x
-    budget x trial on each scenario; write the results into ``out``, beside the rows of
-    other (scenario, policy, budget, trial) keys already there (the rows finished so far stay in
-    ``results.partial.json`` until the run ends, and a rerun with the same env
-    ``settings`` does not run them again). ``settings`` go to the env. ``jobs`` workers
-    run the episodes on ``engine`` (:data:`ENGINES`); ``address`` is the Ray cluster's
-    (``"auto"``, ``"ray://host:10001"``; None: a local Ray)."""
+    """Run every paper policy (or those named in ``policies``: paper policies, model paths
+    or ``zoo:NAME``, :mod:`wsl_gym.zoo`, and policies of :func:`policy_factory`), each
+    checked before any work, x budget x trial on each scenario; write the results into
+    ``out``, beside the rows of other (scenario, policy, budget, trial) keys already there
+    (the rows finished so far stay in ``results.partial.json`` until the run ends, and a
+    rerun with the same env ``settings`` does not run them again). ``settings`` go to the
+    env. ``jobs`` workers run the episodes on ``engine`` (:data:`ENGINES`); ``address``
+    is the Ray cluster's (``"auto"``, ``"ray://host:10001"``; None: a local Ray)."""
     if engine not in ENGINES:
         raise ValueError(f"unknown engine {engine!r}; known: {', '.join(ENGINES)}")
     if address is not None and engine != "ray":
@@ -163,23 +292,11 @@ def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequenc
 
         import_ray("the ray engine")  # before any work: the hint, not a late traceback
     settings = dict(settings or {})
-    policies = None if policies is None else [zoo.resolve(name) for name in policies]
-    known = {name: budgeted for name, (_, budgeted) in paper_policies().items()}
-    for name in policies or ():
-        if is_model(name):
-            if not Path(name).exists():
-                raise FileNotFoundError(f"no model at {name}")
-            known[name] = True
-    unknown = sorted(set(policies or ()) - set(known))
-    if unknown:
-        raise ValueError(f"unknown policies {unknown}; known: {sorted(known)} or the path "
-                         f"of a trained model (.zip)")
+    chosen = check_policies(policies)
     queue = []
     for scenario in scenarios:
         for t in range(trials):
-            for name, budgeted in known.items():
-                if policies is not None and name not in policies:
-                    continue
+            for name, budgeted in chosen.items():
                 for b in (budgets if budgeted else [0]):
                     queue.append((str(scenario), name, int(b), t, settings))
     start = time.perf_counter()
@@ -235,8 +352,8 @@ def _pool_rows(queue: list[tuple], jobs: int) -> Iterator[dict]:
         return
     ctx = multiprocessing.get_context("forkserver")
     threads = max(1, (os.cpu_count() or 1) // jobs)  # no oversubscription
-    with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_set_threads,
-                             initargs=(threads,)) as pool:
+    with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_init_worker,
+                             initargs=(threads, sys.path)) as pool:
         with main_not_reimported():  # the workers start at the first submits
             futures = [pool.submit(_episode, job) for job in queue]
         for future in as_completed(futures):
@@ -403,13 +520,18 @@ def table1(rows: list[dict]) -> str:
 
 
 def _agents_table(rows: list[dict]) -> str:
-    """Trained agents (rows named ``<algo>:<model>``): test mAP (×100) per budget, mean ±
-    std over trials; empty without such rows."""
-    learned = sorted({(r["scenario"], r["policy"]) for r in rows if ":" in r["policy"]})
+    """Trained agents (rows named ``<algo>:<model>``) and policies of your own (any other
+    name but the paper's): test mAP (×100) per budget, mean ± std over trials; empty
+    without such rows."""
+    paper = paper_policies()
+    others = [r for r in rows if r["policy"] not in paper]
+    learned = sorted({(r["scenario"], r["policy"]) for r in others})
     if not learned:
         return ""
-    budgets = sorted({r["budget"] for r in rows if ":" in r["policy"]})
-    lines = ["", "Trained agents, test mAP (×100) by budget:", "",
+    budgets = sorted({r["budget"] for r in others})
+    heading = ("Trained agents" if all(":" in name for _, name in learned)
+               else "Trained agents and other policies")
+    lines = ["", f"{heading}, test mAP (×100) by budget:", "",
              "| scenario | agent | " + " | ".join(f"budget {b}" for b in budgets) + " |",
              "|---|---|" + "---|" * len(budgets)]
     for scenario, policy in learned:

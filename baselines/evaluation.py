@@ -11,7 +11,7 @@ import numpy as np
 
 from baselines.policies import Policy
 
-__all__ = ["SB3Agent", "agent_group", "run_episode", "run_record"]
+__all__ = ["SB3Agent", "agent_group", "model_algo", "run_episode", "run_record"]
 
 SEED_SUFFIX = re.compile(r"[_-]s\d+$")
 
@@ -28,6 +28,20 @@ def run_record(model: str | Path) -> dict:
     model's ``.zip`` (``{}`` when there is none)."""
     path = Path(model).with_suffix(".json")
     return json.loads(path.read_text()) if path.exists() else {}
+
+
+def model_algo(model: str | Path) -> str:
+    """The algorithm that saved the model ``model`` (``.zip``), as its run record says:
+    without the record a model cannot be loaded, so the benchmark checks this first."""
+    model = Path(model)
+    if not model.exists():
+        raise FileNotFoundError(f"no model at {model}")
+    algo = run_record(model).get("config", {}).get("algo")
+    if algo is None:
+        raise ValueError(f"{model.with_suffix('.json')} is missing or has no config.algo: "
+                         f"cannot tell which algorithm saved {model} (wsl-gym train writes "
+                         f"that run record beside the model)")
+    return algo
 
 
 class SB3Agent(Policy):
@@ -89,7 +103,8 @@ def run_episode(policy: Policy, env, seed: int, options: dict | None = None) -> 
         else:
             skipped += 1
     return {
-        "policy": policy.name, "seed": seed, "map_val": info["map_val"],
+        "policy": getattr(policy, "name", type(policy).__name__), "seed": seed,
+        "map_val": info["map_val"],
         "map_test": info.get("map_test"), "test_errors": info.get("test_errors"),
         "queries_used": info["queries_used"],
         "pseudo_labeled": info["pseudo_labeled"], "return": total,

@@ -1,12 +1,8 @@
-"""The paper's selection policies as agents with one interface.
+"""The paper's selection policies as agents with one interface (:class:`Policy`).
 
-Every policy has ``reset(env)`` (per-episode state; pool-based policies read
-``env.unwrapped.pool()`` there) and ``predict(obs, info) -> action`` (an
-:class:`~wsl_gym.envs.Action`). ``pseudo_label`` says which env setting an SS policy needs
-(``"all"``: the SS baseline, ``"positives"``: SS positives-only, ``None``: no SS, so
-no CIV either).
 Observation entries are read by name from
-:data:`wsl_gym.envs.stream_labeling.OBSERVATION_NAMES`.
+:data:`wsl_gym.envs.stream_labeling.OBSERVATION_NAMES`. A policy of your own joins the
+benchmark by its import path or an entry point (:func:`baselines.benchmark.policy_factory`).
 """
 
 from __future__ import annotations
@@ -27,7 +23,30 @@ CIV_PASSED = OBSERVATION_NAMES.index("civ_passed")
 
 
 class Policy:
-    """Base class: skip everything (the seed model stays as it is)."""
+    """The policy contract, and the Supervised policy (skip everything: the seed model stays
+    as it is).
+
+    For each episode the evaluation loop (:func:`baselines.evaluation.run_episode`) calls
+    ``env.reset(seed=..., options={"budget": ..., **policy.episode_options()})``, then
+    ``policy.reset(env)``, then ``policy.predict(obs, info)`` once per stream frame until the
+    episode ends. A policy needs only these three methods (subclass this one for their
+    defaults):
+
+    - ``reset(env)``: per-episode state; pool-based policies may read the whole stream
+      there (``env.unwrapped.pool()``), stream-based ones must not.
+    - ``predict(obs, info) -> int``: the frame's :class:`~wsl_gym.envs.Action` (0 skip,
+      1 query, 2 pseudo-label); ``info`` holds ``frame_index``, ``budget_left``,
+      ``map_val``, ... (:class:`~wsl_gym.envs.StreamLabelingEnv`). A masked action (a
+      query past the budget, a pseudo-label where not allowed) is a skip flagged
+      ``info["invalid_action"]``.
+    - ``episode_options() -> dict``: the env settings it runs with: ``pseudo_label``
+      (``"all"`` or ``"positives"``: what a pseudo-label adds), ``cross_validate`` (CIV in
+      the observation) and ``allow_pseudo_label`` (False masks action 2). By default they
+      follow ``pseudo_label``: ``"all"`` (the SS baseline), ``"positives"`` (SS
+      positives-only) or ``None`` (no SS, so no CIV and no pseudo-label action either).
+
+    ``name`` names its episodes' rows (the benchmark names them by the name it was given).
+    """
 
     name = "supervised"
     pseudo_label: str | None = None
@@ -43,6 +62,7 @@ class Policy:
                 "allow_pseudo_label": ss}
 
     def predict(self, obs: np.ndarray, info: dict) -> int:
+        """The action on the frame of ``obs`` and ``info``."""
         return int(Action.SKIP)
 
     def __repr__(self) -> str:

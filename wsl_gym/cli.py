@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 DEFAULT_SCENARIO_DIR = Path("scenarios")
-OPTIONAL_MODULES = {"ray"}
+OPTIONAL_MODULES = {"ray", "tensorboard"}
 """Modules of the extras whose absence a subcommand reports as a message (the hint)."""
 
 
@@ -186,14 +186,15 @@ def _cmd_seed(args: argparse.Namespace) -> int:
 
 
 def _cmd_benchmark(args: argparse.Namespace) -> int:
-    from baselines.benchmark import run_benchmark, table1
+    from baselines.benchmark import check_policies, run_benchmark, table1
     from wsl_gym.envs.assets import resolve_scenario
 
     budgets = _budgets(args.budgets)
-    scenario = resolve_scenario(args.scenario)
-    start = time.perf_counter()
     policies = None if args.policies is None else [
         name.strip() for name in args.policies.split(",") if name.strip()]
+    check_policies(policies)  # before a preset is rendered or a seed fitted
+    scenario = resolve_scenario(args.scenario)
+    start = time.perf_counter()
     rows = run_benchmark([scenario], args.trials, budgets, args.out, jobs=args.jobs,
                          settings=_benchmark_settings(args), policies=policies,
                          engine=args.engine, address=args.address)
@@ -234,7 +235,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                          pace_shaping=args.pace_shaping, hyperparameters=hyper,
                          threads=args.threads, imitate=args.imitate,
                          imitate_episodes=args.imitate_episodes)
-    record = train(config, args.out, resume=args.resume)
+    record = train(config, args.out, resume=args.resume, tensorboard=args.tensorboard)
     last = record["evaluations"][-1]["mean_return"] if record["evaluations"] else float("nan")
     print(f"{args.algo}: {record['env_steps']} env steps in {record['train_seconds']:.0f} s; "
           f"last validation return {last:.2f}; model {args.out.with_suffix('.zip')}, "
@@ -243,10 +244,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from baselines.benchmark import policy_name, run_benchmark, table1
+    from baselines.benchmark import check_policies, policy_name, run_benchmark, table1
     from wsl_gym.envs.assets import resolve_scenario
 
     budgets = _budgets(args.budgets)
+    check_policies([str(args.policy)])  # before a preset is rendered or a seed fitted
     rows = run_benchmark([resolve_scenario(args.scenario)], args.trials, budgets, args.out,
                          jobs=args.jobs, settings=_benchmark_settings(args),
                          policies=[str(args.policy)], engine=args.engine,
@@ -521,7 +523,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("results"), help="output folder")
     p.add_argument("--jobs", type=int, default=jobs_default, help="worker processes")
     p.add_argument("--policies", default=None,
-                   help="comma-separated policy names (default: all of them)")
+                   help="comma-separated policies (default: every paper policy): paper "
+                   "policy names, trained models (.zip, zoo:NAME), policies of installed "
+                   "packages (entry points of group wsl_gym.policies, by name) or import "
+                   "paths module:attr of a Policy class or factory (given seed=TRIAL when "
+                   "it takes a seed, else TRIAL when it takes one argument)")
     _add_window_argument(p)
     _add_civ_rows_argument(p)
     _add_engine_arguments(p)
@@ -561,6 +567,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="go on with OUT's run from its last checkpoint (the same settings; "
                    "--timesteps may grow); nothing to resume: train from the start; trained "
                    "to --timesteps already: do nothing")
+    p.add_argument("--tensorboard", type=Path, default=None, metavar="DIR",
+                   help="also write SB3's TensorBoard logs into DIR/<OUT's name>_<run> "
+                   "(rollout/ep_rew_mean, train/ losses, eval/, and env/map_val, "
+                   "env/queries_used, env/pseudo_labeled at episode ends; --resume goes on "
+                   "in the latest run's folder); needs the tensorboard extra: pip install "
+                   "'wsl-gym[tensorboard]'")
     _add_env_arguments(p)
     p.set_defaults(func=_cmd_train)
 
