@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import sys
 import tempfile
 from dataclasses import replace
 
@@ -377,3 +378,40 @@ def test_cli_resume_of_a_finished_run_trains_nothing_and_a_busy_one_is_refused(m
     assert main([*args, "--out", str(tmp_path / "busy")]) == 2
     assert "busy is being trained by another process" in capsys.readouterr().err
     busy.release(done=False)
+
+
+def _scalars(folder) -> dict[str, list[int]]:
+    """The steps of each scalar tag of the TensorBoard event files in ``folder``."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(folder))
+    events.Reload()
+    return {tag: [e.step for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
+
+
+def test_tensorboard_logs_sb3s_figures_and_the_envs_and_a_resume_goes_on_in_them(
+        root, tmp_path, monkeypatch, capsys):
+    pytest.importorskip("tensorboard")
+    config = TrainConfig(scenario=str(root), timesteps=128, n_envs=1, eval_every=64,
+                         eval_episodes=1, checkpoint_every=64,
+                         hyperparameters={"n_steps": 32, "batch_size": 32, "n_epochs": 1},
+                         env={"window": 20, "budget": 3, "cross_validate": False})
+    logs, out = tmp_path / "tb", tmp_path / "run"
+    with monkeypatch.context() as m:  # stopped after its checkpoint at 64 steps
+        m.setattr(ResumableCheckpoints, "_on_step", _stop_at(80))
+        with pytest.raises(KeyboardInterrupt):
+            train(config, out, progress=False, tensorboard=logs)
+    record = train(config, out, progress=False, resume=True, tensorboard=logs)
+    assert record["tensorboard"] == str(logs / "run_1")
+    assert [p.name for p in logs.iterdir()] == ["run_1"]  # the resume went on in it
+    scalars = _scalars(logs / "run_1")
+    for tag in ("rollout/ep_rew_mean", "train/loss", "train/entropy_loss", "eval/mean_reward",
+                "env/map_val", "env/queries_used", "env/pseudo_labeled"):
+        assert tag in scalars, f"{tag} not logged: {sorted(scalars)}"
+    assert scalars["rollout/ep_rew_mean"] == [32, 64, 96, 128]  # both parts'
+    monkeypatch.setitem(sys.modules, "tensorboard", None)  # as if the extra were missing
+    assert main(["train", "--scenario", str(root), "--out", str(tmp_path / "none"),
+                 "--tensorboard", str(logs)]) == 2
+    assert "--tensorboard needs TensorBoard: pip install 'wsl-gym[tensorboard]'" in \
+        capsys.readouterr().err
+    assert not checkpoint_folder(tmp_path / "none").exists()
