@@ -11,6 +11,8 @@ from wsl_gym.data import Scenario, load_scenario
 from wsl_gym.data.synthetic import make_scenario
 from wsl_gym.features.cache import SplitFeatures, load_features, prepare_features
 
+pytest_plugins = ["wsl_gym.testing"]  # the stream_env_checker fixture, as users enable it
+
 
 @pytest.fixture(scope="session")
 def tiny_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
