@@ -1,4 +1,5 @@
-"""StreamLabelingEnv under check_env, SB3, determinism, pickling, rendering and bad input."""
+"""StreamLabelingEnv under check_env, SB3, determinism, pickling and bad input (rendering:
+test_rendering.py)."""
 
 from __future__ import annotations
 
@@ -217,15 +218,6 @@ def test_vectorised_envs(root):
         masks = vec.env_method("action_masks")
         assert len(masks) == 2
         vec.close()
-
-
-def test_render_shows_the_frame(root):
-    env = make(root, render_mode="rgb_array")
-    env.reset(seed=0)
-    image = env.render()
-    frame = env.unwrapped.scenario.stream[env.unwrapped._frames[0]]
-    f = max(1, 480 // frame.width)
-    assert image.shape == (frame.height * f, frame.width * f, 3) and image.dtype == np.uint8
 
 
 def test_pool_is_read_only_and_covers_the_stream(root):

@@ -15,7 +15,6 @@ from gymnasium import spaces
 from wsl_gym._device import checked_device
 from wsl_gym.data.boxes import box_iou
 from wsl_gym.data.images import read_image
-from wsl_gym.data.inspect import draw_boxes
 from wsl_gym.detector.bank import Detections
 from wsl_gym.detector.online import DETECTION_THRESHOLD, DetectorConfig
 from wsl_gym.envs.assets import load_assets
@@ -165,7 +164,7 @@ BUDGET_SCALE = 100
 """v2's budget entries are query counts divided by this (and clipped to 1): the paper's
 budgets are 5-80 queries."""
 RENDER_WIDTH = 480
-"""``render`` upscales frames by an integer factor to at least this width."""
+"""``render`` upscales frames narrower than this to exactly this width (bilinear)."""
 RENDER_DETECTIONS = 5
 """``render`` draws at most this many confident detections, best first."""
 
@@ -247,8 +246,8 @@ class StreamLabelingEnv(gym.Env):
     are cached on disk across model updates and episodes.
 
     **Rendering** (``render_mode="rgb_array"``): the frame, upscaled to >= 480 px wide,
-    with its 5 best detections >= ``score_threshold``, the CIV verdict, the last action and
-    the budget spent.
+    with its 5 best detections >= ``score_threshold``, under a dark caption band: the frame
+    index, the CIV verdict, the last action and the budget spent (:meth:`render`).
 
     **info** every step (and at reset): ``action_mask`` (``action_masks()`` for the
     next step, Gymnasium's convention, so that vector envs need no extra call),
@@ -594,28 +593,40 @@ class StreamLabelingEnv(gym.Env):
         return self._made["pool"]
 
     def render(self) -> np.ndarray | None:
+        """The current frame (the one the next action applies to) as RGB uint8 ``(H, W,
+        3)``: upscaled to :data:`RENDER_WIDTH` px wide when narrower, its
+        :data:`RENDER_DETECTIONS` best detections >= ``score_threshold`` drawn, under a
+        dark caption band: frame index, step, budget spent, the last action, the number
+        of confident detections and the CIV verdict and score
+        (:mod:`wsl_gym.envs.rendering`). ``None`` unless ``render_mode="rgb_array"``."""
         if self.render_mode != "rgb_array":
             return None
         if self.detector is None:
             raise RuntimeError("call reset() before render()")
+        from wsl_gym.envs import rendering as r
+
         t = min(self._t, len(self._frames) - 1)
-        frame = self._stream.frames[int(self._frames[t])]
-        import cv2
-
+        i = int(self._frames[t])
         d = self._detections
-        keep = np.flatnonzero(d.scores >= self.config.score_threshold)[:RENDER_DETECTIONS]
-        f = max(1, RENDER_WIDTH // frame.width)
-        image = cv2.resize(read_image(frame.image_path), None, fx=f, fy=f,
-                           interpolation=cv2.INTER_LINEAR)
-        image = draw_boxes(image, (d.boxes[keep] + 0.5) * f - 0.5, d.labels[keep],
-                           tuple(self.scenario.class_names), scores=d.scores[keep])
-
-        verdict = ("CIV pass" if self._obs[5] else "CIV fail") if len(keep) else "no det"
+        confident = np.flatnonzero(d.scores >= self.config.score_threshold)
+        keep = confident[:RENDER_DETECTIONS]
         last = "-" if self._last_action is None else Action(self._last_action).name.lower()
-        cv2.putText(image, f"{verdict} | last: {last} | budget {self._queries}/"
-                    f"{self._episode.budget}", (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
-                    (255, 255, 0), 1, cv2.LINE_AA)
-        return image
+        if not len(keep):
+            verdict = ("no confident detection", r.CAPTION_TEXT)
+        elif not self._episode.cross_validate:
+            verdict = ("CIV off", r.CAPTION_TEXT)
+        elif self._obs[5]:
+            verdict = (f"CIV pass ({self._obs[4]:.2f})", r.PASS_COLOUR)
+        else:
+            verdict = (f"CIV fail ({self._obs[4]:.2f})", r.FAIL_COLOUR)
+        caption = [
+            [(f"frame {i}   step {t + 1}/{len(self._frames)}   budget {self._queries}/"
+              f"{self._episode.budget}   last: {last}", r.CAPTION_TEXT)],
+            [(f"{len(confident)} confident   ", r.CAPTION_TEXT), verdict],
+        ]
+        return r.draw_frame(read_image(self._stream.frames[i].image_path), d.boxes[keep],
+                            d.labels[keep], d.scores[keep], tuple(self.scenario.class_names),
+                            caption, RENDER_WIDTH)
 
     def _sibling(self) -> StreamLabelingEnv:
         """Another env over this one's loaded scenario, banks, seed and CIV caches (a vector
