@@ -22,7 +22,8 @@ COLOURS = {  # pool-based in blues, stream-based in reds / oranges, as in the pa
     "coin-flip": "#f2a541", "fixed-window": "#e4572e", "adaptive-window": "#a4161a",
 }
 LEARNED_COLOURS = ("#2a9d3f", "#7cc96b", "#155d27", "#a6d96a")
-"""Trained agents (rows named ``<algo>:<model>``) in greens, on Fig. 3."""
+"""Trained agents (rows named ``<algo>:<model>``) and policies of one's own (by import path
+or entry-point name) in greens, on Fig. 3."""
 
 
 def _curve(rows: list[dict], scenario: str, policy: str) -> tuple[np.ndarray, ...]:
@@ -62,10 +63,11 @@ def _plot(rows: list[dict], scenario: str, path: str | Path, suffix: str, title:
         if ss is not None:
             ax.axhline(ss, color="black", linestyle=":", label=f"{suffix.lstrip('+')} alone")
     curves = {name + suffix: colour for name, colour in COLOURS.items()}
-    if learned:  # one curve per agent, its seeds pooled
+    if learned:  # one curve per trained agent (its seeds pooled) or policy of one's own
         rows = [{**r, "policy": agent_group(r["policy"])} for r in rows]
-        agents = sorted({r["policy"] for r in rows
-                         if r["scenario"] == scenario and ":" in r["policy"]})
+        agents = sorted({r["policy"] for r in rows if r["scenario"] == scenario
+                         and r["budget"] and r["policy"] not in COLOURS
+                         and "+" not in r["policy"]})
         curves.update({name: LEARNED_COLOURS[k % len(LEARNED_COLOURS)]
                        for k, name in enumerate(agents)})
     for name, colour in curves.items():
@@ -90,8 +92,8 @@ def _plot(rows: list[dict], scenario: str, path: str | Path, suffix: str, title:
 
 
 def plot_al(rows: list[dict], scenario: str, path: str | Path) -> None:
-    """Fig. 3 in kind: the five AL policies (and any trained agents, seeds pooled), test mAP
-    vs budget, std bands."""
+    """Fig. 3 in kind: the five AL policies (and any trained agents, seeds pooled, and
+    policies of one's own), test mAP vs budget, std bands."""
     _plot(rows, scenario, path, "", "AL policies", learned=True)
 
 
