@@ -241,12 +241,13 @@ with_inf[7] = np.inf
         ({}, X0[:, 0], Y0, r"X must be a 2-D array .* \(found a 1-D array of shape \(300,\)\)"),
         ({}, X0, Y0[:, None, None], "Y must be a 1-D or 2-D array"),
         ({"sigma": 0.0}, X0, Y0, r"sigma must be > 0 \(found 0.0\)"),
+        ({"sigma": 1e-200}, X0, Y0, r"sigma must be in \[1e-150, 1e150\]"),
         ({"penalty": -1.0}, X0, Y0, r"penalty must be > 0 \(found -1.0\)"),
         ({"n_centers": 0}, X0, Y0, r"n_centers must be an integer >= 1 \(found 0\)"),
         ({"solver": "dense"}, X0, Y0, "solver must be 'auto', 'gram' or 'operator'"),
     ],
-    ids=["n-mismatch", "nan-X", "inf-Y", "empty-X", "1d-X", "3d-Y", "sigma", "penalty",
-         "n_centers", "solver"],
+    ids=["n-mismatch", "nan-X", "inf-Y", "empty-X", "1d-X", "3d-Y", "sigma", "tiny-sigma",
+         "penalty", "n_centers", "solver"],
 )
 def test_fit_errors(params, X, Y, match):
     with pytest.raises(ValueError, match=match):
@@ -263,3 +264,62 @@ def test_predict_errors():
         f.predict(with_nan)
     with pytest.raises(ValueError, match=r"warm_start must have shape \(10, 1\)"):
         Falkon(3.0).fit(X0, Y0, centers=f.centers_, warm_start=np.zeros(3))
+
+
+def test_maxiter_past_m_stays_finite_and_exact():
+    """Issue 39: with tol = 0 and maxiter = 200 > M = 60, column 1 came out NaN (its
+    residual went subnormal after CG had used all M directions)."""
+    rng = np.random.default_rng(7)
+    X = rng.standard_normal((400, 16))
+    W = rng.standard_normal((16, 3))
+    Y = np.tanh(X @ W) + 0.1 * rng.standard_normal((400, 3))
+    X2 = rng.standard_normal((100, 16))
+    sigma, penalty = 3.0, 1e-3
+    for solver in ("gram", "operator"):
+        f = Falkon(sigma, penalty=penalty, n_centers=60, maxiter=200, seed=0,
+                   solver=solver).fit(X, Y)
+        assert np.isfinite(f.alpha_).all() and f.n_iter_ <= 60
+        expected = GaussianKernel(sigma)(X2, f.centers_) @ dense_nystrom(
+            X, Y, f.centers_, sigma, penalty)
+        assert rel_err(f.predict(X2), expected) < 1e-8
+
+
+@pytest.mark.parametrize("penalty", [1e-3, 1e-10])
+def test_columns_converging_at_different_iterations(penalty):
+    """A zero column, a constant one and smooth ones at scales 1e-6..1e6, maxiter >> M."""
+    X, Y, X_test = make_data(n=150, d=3, k=4, seed=4)
+    Y = Y * np.array([1.0, 1e-6, 1e6, 1.0])
+    Y[:, 3] = 0.0
+    Y = np.hstack([Y, np.full((150, 1), 2.0)])
+    f = Falkon(2.0, penalty=penalty, n_centers=150, maxiter=500, tol=0.0).fit(X, Y)
+    pred = f.predict(X_test)
+    assert np.isfinite(pred).all() and not pred[:, 3].any() and f.n_iter_ <= 150
+    kernel = GaussianKernel(2.0)
+    w, U = np.linalg.eigh(kernel(X, X))  # kernel ridge with the code's jitter eps M
+    alpha = U @ ((w / (w**2 + penalty * 150 * (w + f.jitter_ * 150)))[:, None] * (U.T @ Y))
+    expected = kernel(X_test, X) @ alpha
+    for j in (0, 1, 2, 4):
+        assert rel_err(pred[:, j], expected[:, j]) < 1e-3
+
+
+def test_conjugate_gradient_past_the_dimension():
+    """maxiter > m: stops at m (reorthogonalised) or at rounding level, stays exact;
+    NaN in the operator is an error, not a silent zero."""
+    rng = np.random.default_rng(1)
+    Q = rng.normal(size=(30, 30))
+    S = Q @ Q.T + np.eye(30)
+    w, U = np.linalg.eigh(S)
+    B = np.column_stack([rng.normal(size=30), U[:, 0], 1e-200 * rng.normal(size=30)])
+    S_t = torch.from_numpy(S)
+    for reorthogonalize in (True, False):
+        X, n_iter = conjugate_gradient(S_t.__matmul__, torch.from_numpy(B), 1000,
+                                       reorthogonalize=reorthogonalize)
+        assert np.isfinite(X.numpy()).all() and n_iter < 1000
+        exact = np.linalg.solve(S, B)
+        assert rel_err(X.numpy()[:, 1], exact[:, 1]) < 1e-10  # one iteration: an eigenvector
+        assert rel_err(X.numpy()[:, 2], exact[:, 2]) < 1e-6
+        assert rel_err(X.numpy()[:, 0], exact[:, 0]) < 1e-6
+    bad = S_t.clone()
+    bad[3, 4] = np.nan
+    with pytest.raises(FloatingPointError, match="apply gave NaN or infinity at iteration 1"):
+        conjugate_gradient(bad.__matmul__, torch.from_numpy(B), 10)

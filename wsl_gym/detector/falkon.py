@@ -116,6 +116,9 @@ class GaussianKernel:
     def _check(self) -> torch.dtype:
         if not self.sigma > 0:
             raise ValueError(f"sigma must be > 0 (found {self.sigma!r})")
+        if not 1e-150 <= self.sigma <= 1e150:
+            raise ValueError(f"sigma must be in [1e-150, 1e150], where 1 / (2 sigma^2) is a "
+                             f"float64 (found {self.sigma!r})")
         if not (isinstance(self.block_size, int | np.integer) and self.block_size >= 1):
             raise ValueError(f"block_size must be an integer >= 1 (found {self.block_size!r})")
         if self.dtype not in _DTYPES:
@@ -198,12 +201,15 @@ def conjugate_gradient(
 
     ``rhs: (m, k)``: the ``k`` columns are solved together (one ``apply`` per iteration),
     each with its own step sizes. A column stops moving once its residual norm is at most
-    ``tol`` times its right-hand side's norm; the loop stops when all have, or after
-    ``maxiter`` iterations (``tol = 0`` runs all of them).
+    ``max(tol, machine epsilon)`` times its right-hand side's norm, or when its curvature
+    ``p^T A p`` is not positive (a breakdown); the loop stops when all have, or after
+    ``maxiter`` iterations (and at most ``m`` with ``reorthogonalize``: the residuals then
+    span the whole space, so the next one is only rounding). NaN or infinity in the
+    residual or in ``apply``'s output raises ``FloatingPointError``.
 
     ``reorthogonalize`` keeps each new residual orthogonal to the earlier ones of its
-    column (classical Gram-Schmidt, twice; ``maxiter * m * k`` floats of memory, and
-    ``O(n_iter m k)`` flops per iteration, small next to ``apply``). Plain CG loses that
+    column (classical Gram-Schmidt, twice; ``min(maxiter, m) * m * k`` floats of memory,
+    and ``O(n_iter m k)`` flops per iteration, small next to ``apply``). Plain CG loses that
     orthogonality in floating point, and its iterates before convergence then depend on the
     last bits of ``apply``: a Gram matrix summed in another order moved the 20th iterate
     by 1e-5 (relative) where the reorthogonalised one moved by 1e-14, so an incremental
@@ -211,21 +217,43 @@ def conjugate_gradient(
     small penalties: at ``lambda = 1e-10`` (module docstring) plain CG was still 1.1x to 2.8x
     above the optimal objective after 50 iterations, the reorthogonalised one at it.
     Exact-arithmetic iterates are the same either way.
+
+    The floor and the cap guard against issue 39: a converged column kept iterating, its recursive
+    residual shrank ~100x per iteration, the reorthogonalisation at iteration ``m`` left
+    only rounding, and within a few more it was subnormal (``|r|^2 ~ 1e-322``), where the
+    ratios ``|r_new|^2 / |r|^2`` came out as 18, 4000, ... instead of < 1: the search
+    direction grew to infinity and ``X += P * 0`` turned the column into NaN.
     """
-    X = torch.zeros_like(rhs) if x0 is None else x0.clone()
+    if reorthogonalize:
+        maxiter = min(maxiter, rhs.shape[0])
+    # each column solved for rhs / max|rhs|, so that squared norms neither under- nor overflow
+    scale = rhs.abs().amax(0)
+    scale = torch.where(scale > 0, scale, 1.0)
+    rhs = rhs / scale
+    X = torch.zeros_like(rhs) if x0 is None else x0 / scale
     R = rhs.clone() if x0 is None else rhs - apply(X)
+    if not bool(torch.isfinite(R).all()):
+        raise FloatingPointError("conjugate_gradient: the initial residual holds NaN or "
+                                 "infinity (rhs, x0 or apply(x0))")
     P = R.clone()
     rs = (R * R).sum(0)
-    threshold = tol**2 * (rhs * rhs).sum(0)
+    floor = max(float(tol), torch.finfo(rhs.dtype).eps) ** 2
+    threshold = floor * (rhs * rhs).sum(0)
     active = rs > threshold
     basis = torch.empty((maxiter, *R.shape), dtype=R.dtype) if reorthogonalize else None
     n_iter = 0
     while n_iter < maxiter and bool(active.any()):
+        # an active column has rs > threshold >= eps^2: no division below is by zero
+        safe_rs = torch.where(active, rs, 1.0)
         if basis is not None:
-            basis[n_iter] = torch.where(active, R / torch.where(rs > 0, rs, 1.0).sqrt(), 0.0)
+            basis[n_iter] = torch.where(active, R / safe_rs.sqrt(), 0.0)
         AP = apply(P)
         pAp = (P * AP).sum(0)
-        step = torch.where(active & (pAp > 0), rs / torch.where(pAp > 0, pAp, 1.0), 0.0)
+        if not bool(torch.isfinite(pAp).all()):
+            raise FloatingPointError(f"conjugate_gradient: apply gave NaN or infinity at "
+                                     f"iteration {n_iter + 1}")
+        active &= pAp > 0
+        step = torch.where(active, rs / torch.where(active, pAp, 1.0), 0.0)
         X += P * step
         R -= AP * step
         if basis is not None:
@@ -233,12 +261,11 @@ def conjugate_gradient(
             for _ in range(2):
                 R -= torch.einsum("imk,ik->mk", Q, torch.einsum("imk,mk->ik", Q, R))
         rs_new = (R * R).sum(0)
-        ratio = torch.where(active, rs_new / torch.where(rs > 0, rs, 1.0), 0.0)
-        P = R + P * ratio
+        P = R + P * torch.where(active, rs_new / safe_rs, 0.0)
         rs = rs_new
         active &= rs > threshold
         n_iter += 1
-    return X, n_iter
+    return X * scale, n_iter
 
 
 def _solve_tri(M: torch.Tensor, v: torch.Tensor, *, transpose: bool = False) -> torch.Tensor:
@@ -390,8 +417,8 @@ class Falkon:
     Parameters: ``sigma`` (Gaussian kernel width), ``penalty`` (lambda in
     ``(1/n) sum ||f(x_i) - y_i||^2 + lambda ||f||_H^2``; scikit-learn's KernelRidge with all
     points as centres has ``alpha = penalty * n``), ``n_centers`` (M), ``maxiter`` (CG
-    iterations), ``tol`` (early stop at this relative residual of ``W beta = c``; 0 runs all
-    ``maxiter``),
+    iterations; at most ``M`` run, :func:`conjugate_gradient`), ``tol`` (early stop at
+    this relative residual of ``W beta = c``; 0 stops at rounding level),
     ``seed`` (int or ``numpy.random.Generator``: the only source of randomness),
     ``solver``, ``block_size`` (rows of ``K_nM`` made at once), ``jitter`` (``eps`` of
     :func:`precondition`), ``cache_mb`` (largest ``Phi`` the operator solver keeps, MiB).
