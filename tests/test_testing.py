@@ -77,7 +77,9 @@ class Shifted(gym.ObservationWrapper):
     """``max_score`` moved past its bound (2): a wrapper, so past the checkers too."""
 
     def observation(self, obs):
-        return obs + np.float32(3 * (obs[-1] > 0))  # from the first step on
+        obs = obs.copy()
+        obs[0] += 3 * (obs[-1] > 0)  # from the first step on
+        return obs
 
 
 @pytest.mark.parametrize(("env_class", "match"), [
@@ -97,7 +99,7 @@ def test_broken_envs_fail_naming_the_check(root, env_class, match):
 def test_a_wrapper_s_out_of_bounds_observation_fails_with_its_entry(root):
     env = Shifted(gym.make(wsl_gym.ENV_IDS[0], scenario=root, **SETTINGS))
     with pytest.raises(AssertionError, match=r"observation check failed at step 1: entries "
-                                             r"\[0, 1\] = .* are outside \[\[-2\.0, -2\.0\]"):
+                                             r"\[0\] = \[.*\] are outside \[\[-2\.0\], \[2\.0\]\]"):
         check_stream_env(env)
     with pytest.raises(TypeError, match="StreamLabelingEnv"):
         check_stream_env(gym.make("CartPole-v1"))
