@@ -3,22 +3,19 @@ test_rendering.py)."""
 
 from __future__ import annotations
 
-import copy
 import functools
-import pickle
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 from civ_settings import FEW_TRIALS
-from gymnasium.utils.env_checker import check_env
-from stable_baselines3.common.env_checker import check_env as sb3_check_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 import wsl_gym
 from wsl_gym.envs import Action, StreamLabelingEnv
 from wsl_gym.envs.stream_labeling import OBSERVATION_NAMES, V1_NAMES
+from wsl_gym.testing import check_stream_env
 
 SETTINGS = {"budget": 5, "retrain_every": 10, "window": 30, "civ": FEW_TRIALS}
 
@@ -43,23 +40,16 @@ def rollout(env, actions, seed=0):
     return out
 
 
-@pytest.mark.parametrize("env_id", wsl_gym.ENV_IDS)
-def test_registered_ids_pass_both_checkers(env_id, root):
-    env = gym.make(env_id, scenario=root, **SETTINGS)
-    check_env(env.unwrapped, skip_render_check=False)
-    sb3_check_env(env.unwrapped, warn=True)
+@pytest.mark.parametrize("env_id", wsl_gym.ENV_IDS, ids=lambda i: i.removeprefix("wsl_gym/"))
+def test_registered_ids_pass_check_stream_env(env_id, root):
+    """Both checkers, the reward identity (at a label cost and scale of their own), masks,
+    determinism (a twin from the spec) and pickling, over random actions; v0's with CIV: a
+    retrain at frame 10, CIV by both models (the others without, for time)."""
+    env = gym.make(env_id, scenario=root, **{**SETTINGS, "budget": 3, "window": 12,
+                                             "label_cost": 0.3, "reward_scale": 10.0,
+                                             "cross_validate": env_id == wsl_gym.ENV_IDS[0]})
+    check_stream_env(env, seed=3)
     assert env.observation_space.dtype == np.float32
-
-
-def test_same_seed_same_actions_same_everything(root):
-    actions = [0, 1, 2, 0, 2, 1] * 3  # a retrain at frame 10, CIV by both models
-    a = rollout(make(root), actions, seed=3)
-    b = rollout(make(root), actions, seed=3)  # its kernel rows mapped from a's disk cache
-    assert len(a) == len(b)
-    for (oa, ra, ia), (ob, rb, ib) in zip(a, b, strict=True):
-        np.testing.assert_array_equal(oa, ob)
-        np.testing.assert_array_equal(ia.pop("action_mask"), ib.pop("action_mask"))
-        assert ra == rb and ia == ib
 
 
 def test_detections_are_those_of_the_current_model(root):
@@ -77,17 +67,14 @@ def test_detections_are_those_of_the_current_model(root):
             _, _, terminated, _, _ = env.step(int(rng.choice(np.flatnonzero(env.action_masks()))))
 
 
-def test_rewards_telescope_to_the_final_gain_minus_costs(root):
+def test_episode_end_reports_the_test_map_within_the_budget(root):
+    """(The rewards' identity is check_stream_env's, above.)"""
     env = make(root, label_cost=0.3, reward_scale=10.0, cross_validate=False)
     rng = np.random.default_rng(0)
-    obs, info = env.reset(seed=1)
-    total, terminated = 0.0, False
+    _, info = env.reset(seed=1)
+    terminated = False
     while not terminated:
-        obs, reward, terminated, _, info = env.step(int(rng.integers(3)))
-        total += reward
-    seed_map = env.unwrapped._seed_map_val
-    expected = 10.0 * (info["map_val"] - seed_map) - 0.3 * info["queries_used"]
-    assert total == pytest.approx(expected, abs=1e-9)
+        _, _, terminated, _, info = env.step(int(rng.integers(3)))
     assert 0.0 <= info["map_test"] <= 1.0
     assert info["queries_used"] <= SETTINGS["budget"]
 
@@ -189,20 +176,6 @@ def test_bad_scenarios_are_named(tmp_path):
     for device in ("gpu0", "tpu", *(() if torch.cuda.is_available() else ("cuda",))):
         with pytest.raises(ValueError, match="device"):
             gym.make(wsl_gym.ENV_IDS[0], scenario=tmp_path, device=device)
-
-
-def test_pickle_and_deepcopy_continue_the_same_episode(root):
-    env = make(root).unwrapped
-    env.reset(seed=2)
-    for a in (1, 2, 0, 1):
-        env.step(a)
-    clones = [pickle.loads(pickle.dumps(env)), copy.deepcopy(env)]
-    expected = [env.step(a) for a in (2, 1, 0)]
-    for clone in clones:
-        got = [clone.step(a) for a in (2, 1, 0)]
-        for (o1, r1, *_), (o2, r2, *_) in zip(expected, got, strict=True):
-            np.testing.assert_array_equal(o1, o2)
-            assert r1 == r2
 
 
 def test_vectorised_envs(root):
