@@ -218,7 +218,7 @@ def conjugate_gradient(
     above the optimal objective after 50 iterations, the reorthogonalised one at it.
     Exact-arithmetic iterates are the same either way.
 
-    The floor and the cap guard against issue 39: a converged column kept iterating, its recursive
+    The floor and the cap guard against NaN past M: a converged column kept iterating, its recursive
     residual shrank ~100x per iteration, the reorthogonalisation at iteration ``m`` left
     only rounding, and within a few more it was subnormal (``|r|^2 ~ 1e-322``), where the
     ratios ``|r_new|^2 / |r|^2`` came out as 18, 4000, ... instead of < 1: the search
