@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import re
 import shlex
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -105,10 +104,12 @@ def cli_commands(block: Block) -> list[tuple[int, list[str]]]:
 
 @pytest.fixture(scope="module")
 def docs_home(tiny_features, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A ``WSL_GYM_HOME`` whose ``tiny`` preset is rendered and prepared."""
+    """A ``WSL_GYM_HOME`` whose ``tiny`` preset is the session's prepared one (a link: the
+    seed detectors other tests fitted there are reused, not fitted again)."""
     scenario, _ = tiny_features
     home = tmp_path_factory.mktemp("docs_home")
-    shutil.copytree(scenario.root, home / "scenarios" / "tiny")
+    (home / "scenarios").mkdir()
+    (home / "scenarios" / "tiny").symlink_to(scenario.root, target_is_directory=True)
     return home
 
 
