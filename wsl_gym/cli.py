@@ -417,6 +417,84 @@ def _add_env_arguments(p: argparse.ArgumentParser) -> None:
     _add_civ_rows_argument(p)
 
 
+def _cache_scenarios(args: argparse.Namespace) -> list[Path]:
+    """The scenario folders ``wsl-gym cache`` covers: those named by ``--scenario`` (folders,
+    or preset names rendered under the home; repeatable or comma-separated), else every
+    one under the home."""
+    from wsl_gym.envs.assets import home
+
+    presets = home() / "scenarios"
+    named = [name for value in args.scenario or [] for name in value.split(",") if name]
+    if not named:
+        return sorted(p for p in presets.iterdir() if p.is_dir()) if presets.is_dir() else []
+    folders = []
+    for name in named:
+        folder = next((f for f in (Path(name), presets / name) if f.is_dir()), None)
+        if folder is None:
+            raise ExpectedError(f"scenario {name!r} is neither a folder nor rendered in "
+                                f"{presets}")
+        folders.append(folder)
+    return folders
+
+
+def _cache_rows(entries: list) -> list[tuple[int, str, float]]:
+    """(bytes, what, last used) of each of ``entries`` (:class:`wsl_gym.cache.CacheEntry`),
+    the CIV stitched images' files as one; the most recently used first, the kept last."""
+    images = [e for e in entries if e.kind == "civ-images"]
+    rows = [(e.size, e.describe(), e.last_used, e.regenerable)
+            for e in entries if e.kind != "civ-images"]
+    if images:
+        rows.append((sum(e.size for e in images), f"CIV stitched images ({len(images):,} "
+                     f"file{'s' * (len(images) != 1)})", max(e.last_used for e in images), True))
+    return [row[:3] for row in sorted(rows, key=lambda row: (not row[3], -row[2]))]
+
+
+def _cmd_cache_list(args: argparse.Namespace) -> int:
+    from datetime import datetime
+
+    from wsl_gym.cache import cache_budget, format_size, scan
+
+    def line(size: int, what: str, used: float) -> str:
+        when = datetime.fromtimestamp(used).strftime("%Y-%m-%d %H:%M") if used else "-"
+        return f"  {format_size(size):>9}  {what:<60} last used {when}"
+
+    scenarios = _cache_scenarios(args)
+    total = regenerable = 0
+    for scenario in scenarios:
+        entries = scan(scenario)
+        print(scenario)
+        for row in _cache_rows(entries):
+            print(line(*row))
+        held = sum(e.size for e in entries)
+        ours = sum(e.size for e in entries if e.regenerable)
+        print(f"  total {format_size(held)}, of which {format_size(ours)} regenerable "
+              f"(bound WSL_GYM_CACHE_GB: {format_size(cache_budget())})")
+        total, regenerable = total + held, regenerable + ours
+    print(f"overall {format_size(total)}, of which {format_size(regenerable)} regenerable, "
+          f"in {len(scenarios)} scenario{'s' * (len(scenarios) != 1)}")
+    return 0
+
+
+def _cmd_cache_clear(args: argparse.Namespace) -> int:
+    from wsl_gym.cache import clear, format_size
+
+    if not (args.seeds or args.civ or args.all):
+        raise ExpectedError("nothing selected to clear: pass --seeds KEY ... (a seed's key or "
+                            "its start, as `wsl-gym cache list` shows), --civ, or --all")
+    freed, names, kept = 0, [], []
+    for scenario in _cache_scenarios(args):
+        deleted, busy = clear(scenario, seeds=args.seeds, civ=args.civ, everything=args.all)
+        freed += sum(e.size for e in deleted)
+        names += [f"{scenario.name}: {what} ({format_size(size)})"
+                  for size, what, _ in _cache_rows(deleted)]
+        kept += [f"{scenario.name}: {e.describe()}: in use by a running process, kept"
+                 for e in busy]
+    print(f"freed {format_size(freed)}" + (": " + "; ".join(names) if names else ""))
+    for note in kept:
+        print(note)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``wsl-gym`` command, one subcommand per job."""
     parser = argparse.ArgumentParser(
@@ -676,6 +754,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--models", type=Path, nargs="*", default=[],
                    help="with --add: the seeds' .zip files to pick from")
     p.set_defaults(func=_cmd_zoo)
+
+    p = sub.add_parser(
+        "cache",
+        help="list or clear the regenerable caches of the scenarios (seeds, CIV)",
+        description="`list`: every cache of each scenario (under $WSL_GYM_HOME/scenarios, "
+        "or --scenario), its size, what it is and when it was last used. `clear`: delete "
+        "the caches named (--seeds KEY ..., --civ, --all); a cache a running process uses "
+        "is kept. The scenario and its prepared features are never deleted. A run keeps "
+        "each scenario's caches within WSL_GYM_CACHE_GB (10) GB, least recently used out.",
+    )
+    cache = p.add_subparsers(dest="cache_command", required=True, metavar="ACTION")
+    for action, func in (("list", _cmd_cache_list), ("clear", _cmd_cache_clear)):
+        q = cache.add_parser(action, help=f"{action} the caches")
+        q.add_argument("--scenario", action="append", metavar="S",
+                       help="preset name or scenario folder (repeatable or comma-separated; "
+                       "default: every one under $WSL_GYM_HOME/scenarios)")
+        q.set_defaults(func=func)
+    q.add_argument("--seeds", nargs="+", default=[], metavar="KEY",
+                   help="the seeds to delete (their keys, or the keys' starts)")
+    q.add_argument("--civ", action="store_true", help="everything CIV cached")
+    q.add_argument("--all", action="store_true",
+                   help="every regenerable cache (never the scenario or its features)")
 
     p = sub.add_parser(
         "demo",

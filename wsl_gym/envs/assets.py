@@ -6,10 +6,12 @@
 pickle is cached beside the features under a name derived from the detector's
 ``MODEL_VERSION``, its config and the feature fingerprint (temp file + rename). Each
 seed (each detector seed of a benchmark's trials) keeps its kernel rows beside it, a few
-GB on a large scenario, so :func:`prune_seed_caches` bounds what the other seeds keep:
-``$WSL_GYM_SEED_CACHE_GB`` (20) per scenario, least recently used first out, each time
-a seed is loaded and each time a split's rows are mapped (written by this process, or,
-while it fitted, by others).
+GB on a large scenario, so each time a seed is loaded and each time a split's rows are
+mapped (written by this process, or, while it fitted, by others), :meth:`Assets.prune`
+brings the scenario's caches within ``$WSL_GYM_CACHE_GB`` (:mod:`wsl_gym.cache`) and its
+other seeds within ``$WSL_GYM_SEED_CACHE_GB`` (20, :func:`prune_seed_caches`), least
+recently used first out. A loaded seed is held in use (:class:`~wsl_gym._io.InUse`)
+while its detector lives: other processes' evictions leave it.
 
 This runs inside ``gym.make``, from whatever script the user wrote, so it starts no
 processes: a spawned or forkserver worker re-imports the caller's ``__main__``, which
@@ -26,12 +28,13 @@ import hashlib
 import json
 import os
 import pickle
-import re
 import time
+import weakref
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from wsl_gym._io import Claim, atomic_write_bytes, file_lock
+from wsl_gym._io import InUse, atomic_write_bytes, file_lock
+from wsl_gym.cache import EVICT_LOCK, enforce, evict, gigabytes, scan_features
 from wsl_gym.data import Scenario, load_scenario
 from wsl_gym.data.synthetic import make_scenario
 from wsl_gym.data.synthetic.presets import PRESETS
@@ -44,7 +47,6 @@ __all__ = ["Assets", "home", "load_assets", "prune_seed_caches", "resolve_scenar
            "seed_cache_budget", "seed_cache_bytes"]
 
 SEED_CACHE_BUDGET = "WSL_GYM_SEED_CACHE_GB"
-_SEED_FILE = re.compile(r"seed-detector-([0-9a-f]{16})\.")
 
 
 def home() -> Path:
@@ -89,10 +91,12 @@ class Assets:
         return bank
 
     def prune(self) -> list[str]:
-        """Bring the scenario's other seeds' caches within :func:`seed_cache_budget`
-        (:func:`prune_seed_caches`); returns the keys deleted."""
-        return prune_seed_caches(self.cache.parent, keep=self.cache.name.split("-")[-1],
-                                 budget=seed_cache_budget())
+        """Bring the scenario's caches within their bounds (:func:`wsl_gym.cache.enforce`:
+        all of them within ``$WSL_GYM_CACHE_GB``, the other seeds within
+        :func:`seed_cache_budget`); returns the keys of the seeds deleted."""
+        evicted = enforce(self.cache.parent, keep=self.cache.name.split("-")[-1],
+                          seed_budget=seed_cache_budget())
+        return [entry.key for entry in evicted if entry.kind == "seed"]
 
 
 def load_assets(scenario: str | Path, config: DetectorConfig) -> Assets:
@@ -107,15 +111,21 @@ def load_assets(scenario: str | Path, config: DetectorConfig) -> Assets:
     path = root / "features" / f"seed-detector-{key}.pkl"
     fit_seconds = None
     with file_lock(path.with_suffix(".lock")):
-        if path.exists():
-            with open(path, "rb") as f:
-                detector = pickle.load(f)
-            os.utime(path)  # used now: the last to be pruned
-        else:
-            start = time.perf_counter()
-            detector = seed_detector(loaded, features, config)
-            fit_seconds = time.perf_counter() - start
-            atomic_write_bytes(path, pickle.dumps(detector, protocol=pickle.HIGHEST_PROTOCOL))
+        in_use = InUse.hold(path.with_suffix(".inuse"))  # before looking: then it stays
+        try:
+            if path.exists():
+                with open(path, "rb") as f:
+                    detector = pickle.load(f)
+                os.utime(path)  # used now: the last to be pruned
+            else:
+                start = time.perf_counter()
+                detector = seed_detector(loaded, features, config)
+                fit_seconds = time.perf_counter() - start
+                atomic_write_bytes(path, pickle.dumps(detector, protocol=pickle.HIGHEST_PROTOCOL))
+        except BaseException:
+            in_use.release()
+            raise
+    weakref.finalize(detector, in_use.release)  # an env keeps its seed detector
     assets = Assets(loaded, features, detector, path.with_suffix(""), fit_seconds)
     assets.prune()
     return assets
@@ -123,58 +133,23 @@ def load_assets(scenario: str | Path, config: DetectorConfig) -> Assets:
 
 def seed_cache_budget() -> int:
     """Bytes of other seeds' caches a scenario keeps: ``$WSL_GYM_SEED_CACHE_GB`` GB (20)."""
-    text = os.environ.get(SEED_CACHE_BUDGET, "20")
-    try:
-        gb = float(text)
-    except ValueError:
-        gb = -1.0
-    if not 0 <= gb < float("inf"):
-        raise ValueError(f"{SEED_CACHE_BUDGET} must be a number of GB >= 0 (found {text!r})")
-    return int(gb * 1e9)
+    return gigabytes(SEED_CACHE_BUDGET, "20")
 
 
 def seed_cache_bytes(cache: Path) -> int:
     """Bytes on disk of the seed cache ``cache`` (:attr:`Assets.cache`): its pickle and
     its kernel rows."""
     return sum(path.stat().st_size for path in cache.parent.glob(f"{cache.name}.*")
-               if path.suffix != ".lock")
+               if path.suffix not in (".lock", ".inuse"))
 
 
 def prune_seed_caches(features_dir: Path, keep: str, budget: int) -> list[str]:
     """Delete the seed-detector caches of ``features_dir`` (pickle and kernel rows) other
     than ``keep``'s, least recently used first, until the rest hold at most ``budget``
-    bytes; returns the keys deleted. A seed that a process is loading, fitting or
-    writing rows of (one of its locks held) is left; one whose rows a process has open
-    stays readable there (the files go, the maps stay valid), and a process that finds
-    its seed pruned fits it, or computes its rows, again."""
-    with file_lock(features_dir / ".seed-detector-prune.lock"):
-        return _prune_locked(features_dir, keep, budget)
-
-
-def _prune_locked(features_dir: Path, keep: str, budget: int) -> list[str]:
-    entries: dict[str, list[Path]] = {}
-    for path in features_dir.glob("seed-detector-*"):
-        match = _SEED_FILE.match(path.name)
-        if match and match.group(1) != keep:
-            entries.setdefault(match.group(1), []).append(path)
-    data = {key: found for key, paths in entries.items()  # lock files stay: skip them
-            if (found := [p for p in paths if p.suffix != ".lock"])}
-    stats = {key: [p.stat() for p in paths] for key, paths in data.items()}
-    held = sum(s.st_size for found in stats.values() for s in found)
-    pruned = []
-    for key in sorted(data, key=lambda k: max(s.st_mtime for s in stats[k])):
-        if held <= budget:
-            break
-        claims = [Claim.take(lock) for lock in entries[key] if lock.suffix == ".lock"]
-        try:
-            if all(claims):
-                # kernel rows first: their file marks a split's cache as there
-                for path in sorted(data[key], key=lambda p: not p.name.endswith(".kernel.npy")):
-                    path.unlink(missing_ok=True)
-                held -= sum(s.st_size for s in stats[key])
-                pruned.append(key)
-        finally:
-            for claim in claims:
-                if claim is not None:
-                    claim.release(done=False)
-    return pruned
+    bytes; returns the keys deleted. A seed that another process uses, or that a process
+    is loading, fitting or writing rows of (one of its locks held) is left; one whose
+    rows this process has open stays readable here (the files go, the maps stay valid),
+    and a process that finds its seed pruned fits it, or computes its rows, again."""
+    with file_lock(features_dir / EVICT_LOCK):
+        seeds = [e for e in scan_features(features_dir) if e.kind == "seed" and e.key != keep]
+        return [entry.key for entry in evict(seeds, budget)]
