@@ -267,3 +267,25 @@ def test_a_full_disk_fails_a_feature_cache_write_cleanly(tmp_path, monkeypatch):
     _assert_full(error, path, 4000 + 128)
     np.testing.assert_array_equal(np.load(path), np.zeros(4, np.float32))
     assert os.listdir(path.parent) == ["stream.boxes.npy"]
+
+
+def test_a_civ_store_being_written_is_kept_and_its_lock_never_deleted(tmp_path, capsys):
+    """A memory-mapped CIV store (a folder: its slots file and its writers' lock) goes as a
+    unit, only when no writer holds its lock."""
+    from wsl_gym._io import file_lock
+
+    root = _scenario(tmp_path / "s")
+    store = root / "features" / "civ" / "rows-f00d-int16"
+    _file(store / "slots", 6000)
+    found = _by_key(cache.scan(root))["rows-f00d-int16"]
+    assert (found.kind, found.size, found.describe()) == ("civ-rows", 6000,
+                                                         "CIV rows f00d-int16")
+    with file_lock(store / "lock"):  # a writer
+        assert main(["cache", "clear", "--civ", "--scenario", str(root)]) == 0
+        out = capsys.readouterr().out
+        assert out.startswith("freed 9.0 kB: ")
+        assert "s: CIV rows f00d-int16: in use by a running process, kept" in out
+        assert (store / "slots").exists()
+    assert main(["cache", "clear", "--civ", "--scenario", str(root)]) == 0
+    assert capsys.readouterr().out == "freed 6.0 kB: s: CIV rows f00d-int16 (6.0 kB)\n"
+    assert not (store / "slots").exists() and (store / "lock").exists()

@@ -108,9 +108,14 @@ def format_size(size: float) -> str:
     return f"{size / 1000:.1f} GB"
 
 
+def _is_lock(name: str) -> bool:
+    """A lock, claim or in-use marker: taken, never deleted (that could let a second holder in)."""
+    return name == "lock" or name.endswith(_LOCKS)
+
+
 def _is_data(name: str) -> bool:
-    """A cache's data file: not a lock, claim or in-use marker, nor a temp file being written."""
-    return not (name.endswith(_LOCKS) or (name.startswith(".") and name.endswith(".tmp")))
+    """A cache's data file: not a lock, nor a temp file being written."""
+    return not (_is_lock(name) or (name.startswith(".") and name.endswith(".tmp")))
 
 
 def _stats(paths: Iterable[Path]) -> tuple[int, float]:
@@ -172,9 +177,11 @@ def _civ_entries(scenario: Path, civ: Path) -> list[CacheEntry]:
     groups: dict[str, list[Path]] = {}
     entries = []
     for path in civ.iterdir():
-        if path.is_dir():
+        if path.is_dir():  # a store: its writers' locks taken before it goes
             kind = "civ-rows" if path.name.startswith("rows-") else "civ"
-            entries.append(CacheEntry(scenario, kind, path.name, [path], [], *_stats([path])))
+            locks = sorted(p for p in path.iterdir() if _is_lock(p.name))
+            entries.append(CacheEntry(scenario, kind, path.name, [path], locks,
+                                      *_stats([path])))
         elif _is_data(path.name):
             groups.setdefault(path.name.split(".")[0], []).append(path)
     entries += [CacheEntry(scenario, "civ-images", key, paths, [], *_stats(paths))
@@ -197,8 +204,8 @@ def _delete(entry: CacheEntry) -> bool:
 
 
 def _delete_folder(folder: Path) -> None:
-    """Delete the data files of ``folder``, then the folders left empty: a file being
-    written there (a temp file) is left, with its folder, for its rename."""
+    """Delete the data files of ``folder``, then the folders left empty: locks stay, and a
+    file being written there (a temp file) is left, with its folder, for its rename."""
     for root, _, files in os.walk(folder, topdown=False):
         for name in files:
             if _is_data(name):
