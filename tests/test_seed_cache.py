@@ -116,3 +116,33 @@ def test_benchmark_prefits_only_the_seeds_its_budget_keeps(tiny_features, tmp_pa
     monkeypatch.setenv(SEED_CACHE_BUDGET, "0")
     _make_seeds([(str(root), "supervised", 0, trial, {}) for trial in range(3)], progress=False)
     assert len(list((root / "features").glob("seed-detector-*.pkl"))) == 1
+
+
+def test_a_full_disk_fails_a_seeds_rows_cleanly_and_they_come_back(tiny_features, tmp_path,
+                                                                   monkeypatch):
+    """Writing a split's kernel rows on a full disk is a CacheFullError naming the file; no
+    temp file is left, the seed is held in use meanwhile, and the next try writes them."""
+    import errno
+
+    from wsl_gym._io import CacheFullError, Claim
+
+    scenario, _ = tiny_features
+    root = copytree(scenario.root, tmp_path / "tiny",
+                    ignore=lambda _, names: [n for n in names if n.startswith("seed-")])
+    assets = load_assets(root, DetectorConfig(seed=1))
+    assert Claim.take(assets.cache.with_suffix(".inuse")) is None  # an evictor skips it
+
+    def no_space(*args):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "posix_fallocate", no_space)
+    with pytest.raises(CacheFullError, match=r"\.test\.kernel\.npy.*bytes needed.*"
+                       r"wsl-gym cache clear.*WSL_GYM_CACHE_GB"):
+        assets.bank("test")
+    monkeypatch.undo()
+    features = root / "features"
+    assert not list(features.glob(f"{assets.cache.name}.test.*.npy"))
+    assert not list(features.glob(".*.tmp"))
+    bank = assets.bank("test")
+    assert list(features.glob(f"{assets.cache.name}.test.*.npy"))
+    assert len(bank) and np.isfinite(bank.kernel_block(np.arange(len(bank)))).all()
