@@ -11,7 +11,8 @@ import pytest
 from wsl_gym.cli import build_parser, main
 
 SUBCOMMANDS = ["make-scenario", "show-scenario", "train-rpn", "prepare", "seed", "benchmark",
-               "train", "evaluate", "compare", "curves", "diagnose", "sweep", "zoo", "demo"]
+               "train", "evaluate", "compare", "curves", "diagnose", "sweep", "zoo", "demo",
+               "cache"]
 
 
 def test_every_subcommand_is_listed():
