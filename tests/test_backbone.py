@@ -266,3 +266,21 @@ def test_folded_batchnorm_is_the_same_map(bb, photos):
         scale = float(ref.abs().max())
         np.testing.assert_allclose(folded[name].numpy(), ref.numpy(), atol=1e-4 * scale,
                                    err_msg=name)
+
+
+def test_load_backbone_reads_the_weights_once_and_hands_out_copies(monkeypatch):
+    from wsl_gym.features import backbone as module
+
+    calls = []
+
+    def loader(fold_batchnorm):
+        calls.append(fold_batchnorm)
+        return EfficientNetLite0().freeze(fold_batchnorm)
+
+    monkeypatch.setitem(module.BACKBONES, "counted", loader)
+    first, second = load_backbone("counted"), load_backbone("counted")
+    assert calls == [True]
+    assert first is not second
+    for a, b in zip(first.parameters(), second.parameters(), strict=True):
+        assert a is not b and torch.equal(a, b)
+    module._loaded_backbone.cache_clear()

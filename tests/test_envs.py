@@ -44,9 +44,11 @@ def rollout(env, actions, seed=0):
 def test_registered_ids_pass_check_stream_env(env_id, root):
     """Both checkers, the reward identity (at a label cost and scale of their own), masks,
     determinism (a twin from the spec) and pickling, over random actions; v0's with CIV: a
-    retrain at frame 10, CIV by both models (the others without, for time)."""
+    retrain at frame 10, CIV by both models (the others without, for time). Every reset
+    plays the same 12 frames, so the checkers' resets reuse CIV's stitched images."""
     env = gym.make(env_id, scenario=root, **{**SETTINGS, "budget": 3, "window": 12,
-                                             "label_cost": 0.3, "reward_scale": 10.0,
+                                             "stream_range": (0, 12), "label_cost": 0.3,
+                                             "reward_scale": 10.0,
                                              "cross_validate": env_id == wsl_gym.ENV_IDS[0]})
     check_stream_env(env, seed=3)
     assert env.observation_space.dtype == np.float32

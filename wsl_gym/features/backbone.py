@@ -14,6 +14,8 @@ for post-training quantisation); ImageNet mean/std is *not* what these weights s
 
 from __future__ import annotations
 
+import copy
+import functools
 import hashlib
 import io
 import re
@@ -297,7 +299,14 @@ BACKBONES = {"efficientnet_lite0": _load_lite0}
 def load_backbone(name: str = "efficientnet_lite0", fold_batchnorm: bool = True
                   ) -> EfficientNetLite0:
     """The named backbone with its shipped ImageNet weights, frozen and in eval mode (its
-    BatchNorms folded into the convs unless ``fold_batchnorm`` is False)."""
+    BatchNorms folded into the convs unless ``fold_batchnorm`` is False): a copy of the one
+    loaded once per process (reading, checking and folding the weights took 1.6 s an env's
+    CIV extractor, where a copy takes milliseconds)."""
     if name not in BACKBONES:
         raise ValueError(f"unknown backbone {name!r}; known: {', '.join(sorted(BACKBONES))}")
+    return copy.deepcopy(_loaded_backbone(name, fold_batchnorm))
+
+
+@functools.cache
+def _loaded_backbone(name: str, fold_batchnorm: bool) -> EfficientNetLite0:
     return BACKBONES[name](fold_batchnorm)
