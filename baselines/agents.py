@@ -577,7 +577,9 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
         torch.set_num_threads(threads)
         envs.close()
         eval_env.close()
-    model.save(str(out) + ".zip")
+    buffer = io.BytesIO()  # written whole or not at all, as the checkpoints are
+    model.save(buffer)
+    atomic_write_bytes(Path(str(out) + ".zip"), buffer.getvalue())
     saver.save(checkpoint=False)
     imitation = state.get("imitation")
     seconds = sum(p["seconds"] for p in state["parts"]) + (imitation or {}).get("seconds", 0)
