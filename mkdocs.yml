@@ -44,6 +44,7 @@ nav:
       - Baselines and the benchmark: benchmark.md
       - Learned agents and the zoo: agents.md
       - Checking an env in pytest: testing.md
+      - Disk and caches: caches.md
   - Speed: speed.md
   - Reproducibility across machines: reproducibility.md
   - Running on Ray: ray.md
