@@ -1,6 +1,7 @@
 """CIV's scoring of stitched images: raw kernel rows scored as ``K alpha`` (what CIV does)
-against the whitened rows the banks hold, ``Phi beta`` (the reference), on the same
-stitched images.
+against the whitened rows the banks hold, ``Phi beta`` (the reference), and the rows
+store's quantised whitened rows (``CIVConfig(rows="int16")``: int16 rows with a scale per
+row, float16 refinement features) against the exact path, on the same stitched images.
 
 For two models (the seed, and the seed after ``--queries`` stream frames' ground truth, so
 that more detections are confident), CIV plans its trials on ``--frames`` stream frames
@@ -26,6 +27,7 @@ from wsl_gym.detector.online import DETECTION_THRESHOLD
 from wsl_gym.envs.assets import load_assets, resolve_scenario
 from wsl_gym.features.extractor import FeatureExtractor
 from wsl_gym.scoring.civ import CIVConfig, CrossImageValidator
+from wsl_gym.scoring.civ_store import quantise_rows, quantised_scores
 
 
 def verdicts(civ, det, trials, rows, score) -> tuple[np.ndarray, np.ndarray]:
@@ -60,6 +62,7 @@ def main() -> None:
     totals = {"trials": 0, "same trials": 0, "detections": 0, "same detections": 0,
               "frames": 0, "same frames": 0}
     max_diff, seconds, images = 0.0, {"K alpha": 0.0, "Phi beta": 0.0}, 0
+    q_same = {"trials": 0, "frames": 0, "max diff": 0.0}
     for name, det in (("seed", assets.seed), (f"after {args.queries} queries", later)):
         for i in range(args.frames):
             checked, trials = civ.plan(i, assets.scenario.stream[i], det.predict(stream, i))
@@ -82,10 +85,20 @@ def main() -> None:
             ok_ref, s_ref = verdicts(civ, det, trials, ref,
                                      lambda P, c, d=det: d.score_rows(P)[:, c])
             max_diff = max(max_diff, float(np.abs(s - s_ref).max()))
+            quantised = {}
+            for k, (_, P, R) in ref.items():
+                q, scale = quantise_rows(P)
+                quantised[k] = (loaded[k][0], (q, scale), R.astype(np.float16))
+            ok_q, s_q = verdicts(civ, det, trials, quantised,
+                                 lambda Q, c, d=det: quantised_scores(*Q, d._beta32[:, c]))
+            q_same["max diff"] = max(q_same["max diff"], float(np.abs(s - s_q).max()))
+            q_same["trials"] += int((ok == ok_q).sum())
             per_detection = [np.array([t.detection == k for t in trials]) for k in
                              range(len(checked))]
             passed = [ok[m].sum() >= config.min_successes for m in per_detection]
             passed_ref = [ok_ref[m].sum() >= config.min_successes for m in per_detection]
+            passed_q = [ok_q[m].sum() >= config.min_successes for m in per_detection]
+            q_same["frames"] += all(passed) == all(passed_q)
             totals["trials"] += len(trials)
             totals["same trials"] += int((ok == ok_ref).sum())
             totals["detections"] += len(passed)
@@ -97,6 +110,12 @@ def main() -> None:
           f"detection verdicts: {totals['same detections']} of {totals['detections']}; "
           f"frame verdicts: {totals['same frames']} of {totals['frames']}; "
           f"largest |top score difference| {max_diff:.2e}")
+    n_t, n_f = max(totals["trials"], 1), max(totals["frames"], 1)
+    print(f"rows int16 (CIVConfig(rows='int16')) against the exact path (K alpha, float64): "
+          f"identical trial verdicts {100 * q_same['trials'] / n_t:.2f}% "
+          f"({q_same['trials']} of {totals['trials']}), frame verdicts "
+          f"{100 * q_same['frames'] / n_f:.2f}% ({q_same['frames']} of {totals['frames']}); "
+          f"largest |top score difference| {q_same['max diff']:.2e}")
     ms = {k: 1000 * v / images for k, v in seconds.items()}
     print(f"rows of one stitched image (1 thread, {images} images): K alpha "
           f"{ms['K alpha']:.1f} ms, Phi beta (reference) {ms['Phi beta']:.1f} ms; "

@@ -10,7 +10,7 @@ of the env's per-step cost. Goals: >= 1,000 steps/s for ``--window 300 --budget 
 no CIV) and >= 200 steps/s over the whole stream with CIV and pseudo-labels.
 
     python benchmarks/env_speed.py [--scenario large-shift] [--episodes 2] [--query-only]
-        [--observation v1] [--civ-rows-on-disk]
+        [--observation v1] [--civ-rows-in-memory] [--civ-rows float32|int16]
 """
 
 from __future__ import annotations
@@ -45,8 +45,15 @@ def main() -> None:
                         help="the observation's version (the -v0 or -v1 id)")
     parser.add_argument("--no-test-report", action="store_true",
                         help="report_test=False (as training runs: no test mAP at episode end)")
-    parser.add_argument("--civ-rows-on-disk", action="store_true",
-                        help="keep CIV's stitched images' kernel rows on disk (civ_rows_on_disk)")
+    parser.add_argument("--civ-rows-on-disk", action="store_true", default=True,
+                        help="keep CIV's stitched images' kernel rows in the disk store "
+                             "(civ_rows_on_disk, the env's default)")
+    parser.add_argument("--civ-rows-in-memory", dest="civ_rows_on_disk",
+                        action="store_false",
+                        help="civ_rows_on_disk=False: rows computed from the cached RoI "
+                             "features, kept in memory only")
+    parser.add_argument("--civ-rows", default=None, choices=["float32", "int16"],
+                        help="CIVConfig.rows (default: the env's, int16)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     start = time.perf_counter()
@@ -54,7 +61,8 @@ def main() -> None:
                    budget=args.budget, cross_validate=not args.query_only,
                    allow_pseudo_label=not args.query_only, report_test=not args.no_test_report,
                    device=args.device, observation=args.observation,
-                   civ_rows_on_disk=args.civ_rows_on_disk)
+                   civ_rows_on_disk=args.civ_rows_on_disk,
+                   **({} if args.civ_rows is None else {"civ": {"rows": args.civ_rows}}))
     print(f"make: {time.perf_counter() - start:.1f} s")
     steps, seconds = run(env, "random", 0)
     print(f"warm-up episode: {steps} steps in {seconds:.1f} s ({steps / seconds:.0f} steps/s)")

@@ -21,6 +21,7 @@ from wsl_gym.detector.protocol import seed_detector
 from wsl_gym.features.extractor import FeatureExtractor
 from wsl_gym.scoring import CIVConfig, CrossImageValidator, paste
 from wsl_gym.scoring.civ import _RowsStore
+from wsl_gym.scoring.civ_store import RowsStore, quantise_rows
 
 
 @pytest.mark.parametrize(("size", "expected"), [(50, 50), (90, 60), (10, 60)])
@@ -106,20 +107,28 @@ def test_same_seed_same_result_with_and_without_the_cache(setting, tmp_path):
     assert {f"{t.key}.npys" for t in trials} == {p.name for p in tmp_path.iterdir()}
 
 
+@pytest.mark.parametrize("kind", ["float32", "int16"])
 def test_kernel_rows_kept_on_disk_give_the_same_bits_and_serve_only_their_basis(
-        setting, tmp_path, monkeypatch):
+        setting, tmp_path, monkeypatch, kind):
+    """The exact store (``float32``) gives the bits of rows computed in memory; the
+    quantised one (``int16``) the same verdicts here, its scores within 1e-3."""
     scenario, _, det, extractor = setting
     frame = scenario.stream[1]
     dets = _one(frame.boxes[0], frame.labels[0])
-    config = CIVConfig(seed=4)
+    config = CIVConfig(seed=4, rows=kind)
     a = CrossImageValidator(extractor, scenario.labeled, config, tmp_path).validate(
         det, 1, frame, dets)
     keeping = CrossImageValidator(extractor, scenario.labeled, config, tmp_path,
                                   rows_on_disk=True)
-    np.testing.assert_array_equal(keeping.validate(det, 1, frame, dets).consistency,
-                                  a.consistency)
+    kept = keeping.validate(det, 1, frame, dets)
+    if kind == "float32":
+        np.testing.assert_array_equal(kept.consistency, a.consistency)
+    else:
+        np.testing.assert_array_equal(kept.successes, a.successes)
+        np.testing.assert_allclose(kept.consistency, a.consistency, atol=1e-3)
     basis = det.basis_
-    assert len(list((tmp_path / f"rows-{basis.fingerprint}").glob("*.npys"))) == 5
+    store = keeping.store(det)
+    assert store.path == tmp_path / f"rows-{basis.fingerprint}-{kind}" and len(store) == 5
     assert pickle.loads(pickle.dumps(basis)).fingerprint == basis.fingerprint
 
     def no_rows(*args, **kwargs):
@@ -130,8 +139,8 @@ def test_kernel_rows_kept_on_disk_give_the_same_bits_and_serve_only_their_basis(
                                  rows_on_disk=True)
     for detector in (det, det.copy()):  # a copy of the seed shares its basis and its rows
         c = reader.validate(detector, 1, frame, dets)
-        np.testing.assert_array_equal(c.successes, a.successes)
-        np.testing.assert_array_equal(c.consistency, a.consistency)
+        np.testing.assert_array_equal(c.successes, kept.successes)
+        np.testing.assert_array_equal(c.consistency, kept.consistency)
     assert reader.extractions == 0
     moved = copy.copy(basis)
     moved.__dict__.pop("fingerprint")
@@ -139,6 +148,8 @@ def test_kernel_rows_kept_on_disk_give_the_same_bits_and_serve_only_their_basis(
     assert moved.fingerprint != basis.fingerprint
     with pytest.raises(ValueError, match="cache_dir"):
         CrossImageValidator(extractor, scenario.labeled, config, rows_on_disk=True)
+    with pytest.raises(ValueError, match="rows"):
+        CIVConfig(rows="float16")
 
 
 def test_a_damaged_cache_file_is_named_not_read_as_rows(setting, tmp_path):
@@ -237,3 +248,155 @@ def test_the_memory_store_drops_the_oldest_past_its_byte_bound():
         assert kept == expected and store.nbytes == sum(sizes[j] for j in kept) <= 1000
     store.put("k4", (np.zeros(50, np.uint8),))  # a replaced entry is counted once
     assert store.nbytes == sizes[2] + sizes[3] + 50 and len(store) == 3
+
+
+def _store_arrays(k: int, P: int = 7, M: int = 16, r: int = 5):
+    rng = np.random.default_rng(k)
+    n = P - k % 3
+    q, scale = quantise_rows(rng.normal(size=(n, M)).astype(np.float32))
+    return (rng.random((n, 4)).astype(np.float32), q, scale,
+            rng.random((n, r)).astype(np.float16))
+
+
+def _key(k: int) -> str:
+    return f"{k:032x}"
+
+
+def _write_keys(path, keys):
+    store = RowsStore(path, "int16", 7, 16, 5, capacity=10**9)
+    for k in keys:
+        store.put(_key(k), *_store_arrays(k))
+
+
+def _check(store, k):
+    got = store.get(_key(k))
+    assert got is not None, k
+    arrays, token = got
+    for name, expected in zip(("boxes", "rows", "scale", "refine"), _store_arrays(k),
+                              strict=True):
+        np.testing.assert_array_equal(arrays[name], expected)
+    assert store.valid(token)
+
+
+def test_rows_store_two_processes_writing_at_once_and_a_reader_while_they_append(tmp_path):
+    """Two processes write 200 images each into one store, half of them the same keys,
+    while a reader here indexes and reads what is there: every image it finds is whole,
+    and afterwards each of the 300 keys is in one slot with its own arrays."""
+    import multiprocessing as mp
+
+    path = tmp_path / "rows-x-int16"
+    RowsStore(path, "int16", 7, 16, 5, capacity=10**9)
+    ctx = mp.get_context("fork")
+    writers = [ctx.Process(target=_write_keys, args=(path, list(range(lo, lo + 200))))
+               for lo in (0, 100)]
+    for w in writers:
+        w.start()
+    reader = RowsStore(path, "int16", 7, 16, 5, capacity=10**9)
+    seen = set()
+    while any(w.is_alive() for w in writers) or len(seen) < 300:
+        reader.refresh()
+        for k in range(300):
+            if k not in seen and _key(k) in reader:
+                _check(reader, k)
+                seen.add(k)
+        if not any(w.is_alive() for w in writers):
+            reader.refresh()
+            assert all(_key(k) in reader for k in range(300))
+    for w in writers:
+        w.join()
+        assert w.exitcode == 0
+    again = RowsStore(path, "int16", 7, 16, 5, capacity=10**9)
+    assert len(again) == 300
+    for k in range(300):
+        _check(again, k)
+    slots = (again.file.stat().st_size - 4096) // again.slot_bytes
+    assert slots >= 300 and slots < 300 + 2 * 32
+
+
+def test_rows_store_threads_writing_at_once(tmp_path):
+    path = tmp_path / "rows-t-int16"
+    workers = [threading.Thread(target=_write_keys, args=(path, list(range(lo, lo + 60))))
+               for lo in (0, 30)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    store = RowsStore(path, "int16", 7, 16, 5, capacity=10**9)
+    assert len(store) == 90
+    for k in range(90):
+        _check(store, k)
+
+
+def test_rows_store_keeps_the_most_recently_used_within_its_bound(tmp_path):
+    store = RowsStore(tmp_path / "s", "int16", 7, 16, 5, capacity=0)  # MIN_SLOTS slots
+    from wsl_gym.scoring.civ_store import MIN_SLOTS
+
+    for k in range(MIN_SLOTS):
+        store.put(_key(k), *_store_arrays(k))
+    _check(store, 0)  # used: the last to go
+    for k in range(MIN_SLOTS, MIN_SLOTS + 10):
+        store.put(_key(k), *_store_arrays(k))
+    assert store.file.stat().st_size == 4096 + MIN_SLOTS * store.slot_bytes
+    assert _key(0) in store and len(store) == MIN_SLOTS
+    assert all(_key(k) not in store for k in range(1, 11))
+    for k in [0, *range(11, MIN_SLOTS + 10)]:
+        _check(store, k)
+
+
+def test_a_truncated_or_damaged_rows_store_is_named_not_trusted(tmp_path):
+    path = tmp_path / "rows-d-int16"
+    _write_keys(path, range(3))
+    store = RowsStore(path, "int16", 7, 16, 5, capacity=10**9)
+    slot = store._index[_key(1).encode()]
+    with open(store.file, "r+b") as f:  # a flipped byte in slot 1's rows
+        f.seek(4096 + slot * store.slot_bytes + 64 + 7 * 4 * 4 + 10)
+        byte = f.read(1)
+        f.seek(-1, 1)
+        f.write(bytes([byte[0] ^ 0xFF]))
+    damaged = RowsStore(path, "int16", 7, 16, 5, capacity=10**9)
+    with pytest.warns(RuntimeWarning, match="slots.*damaged"):
+        assert damaged.get(_key(1)) is None
+    _check(damaged, 0)
+    damaged.put(_key(1), *_store_arrays(1))  # made again
+    _check(damaged, 1)
+    with open(store.file, "r+b") as f:
+        f.truncate(store.file.stat().st_size - 100)
+    with pytest.raises(ValueError, match=f"{store.file}.*truncated"):
+        RowsStore(path, "int16", 7, 16, 5, capacity=10**9)
+    store.file.write_bytes(b"not a store")
+    with pytest.raises(ValueError, match=f"{store.file}.*damaged"):
+        RowsStore(path, "int16", 7, 16, 5, capacity=10**9)
+    with pytest.raises(ValueError, match="layout"):
+        _write_keys(tmp_path / "other", [0])
+        RowsStore(tmp_path / "other", "int16", 7, 17, 5, capacity=10**9)
+
+
+def test_a_full_disk_is_an_error_naming_the_store_and_its_bound(tmp_path, monkeypatch):
+    import errno
+
+    store = RowsStore(tmp_path / "s", "int16", 7, 16, 5, capacity=10**9)
+
+    def full(*args):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "posix_fallocate", full)
+    with pytest.raises(OSError, match="rows store .*slots.*bound.*WSL_GYM_CIV_CACHE_GB"):
+        store.put(_key(0), *_store_arrays(0))
+    assert store.file.stat().st_size == 4096 and len(RowsStore(
+        tmp_path / "s", "int16", 7, 16, 5, capacity=10**9)) == 0
+
+
+def test_the_features_files_are_pruned_to_their_share_of_the_bound(setting, tmp_path,
+                                                                    monkeypatch):
+    scenario, _, det, extractor = setting
+    monkeypatch.setenv("WSL_GYM_CIV_CACHE_GB", "0.000004")  # 4 kB: 1 kB of RoI files
+    civ = CrossImageValidator(extractor, scenario.labeled, CIVConfig(seed=4), tmp_path)
+    for k in range(6):
+        (tmp_path / f"{k:032x}.npys").write_bytes(b"x" * 300)
+        os.utime(tmp_path / f"{k:032x}.npys", (k, k))
+    assert civ.prune_features() <= 900
+    assert sorted(p.name for p in tmp_path.glob("*.npys")) == [f"{k:032x}.npys"
+                                                             for k in (3, 4, 5)]
+    monkeypatch.setenv("WSL_GYM_CIV_CACHE_GB", "x")
+    with pytest.raises(ValueError, match="WSL_GYM_CIV_CACHE_GB"):
+        CrossImageValidator(extractor, scenario.labeled)

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import os
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -49,6 +50,13 @@ from wsl_gym.data.images import read_image
 from wsl_gym.data.scenario import Frame
 from wsl_gym.detector.bank import Detections
 from wsl_gym.detector.online import OnlineDetector
+from wsl_gym.scoring.civ_store import (
+    ROWS_KINDS,
+    RowsStore,
+    _bound_bytes,
+    quantise_rows,
+    quantised_scores,
+)
 
 __all__ = ["CIVConfig", "CIVResult", "CrossImageValidator", "Trial", "paste", "paste_box"]
 
@@ -68,6 +76,16 @@ class CIVConfig:
     max_size: float = 0.6
     max_detections: int = 5
     seed: int = 0
+    rows: str = "int16"
+    """How the disk store of kernel rows keeps them (``rows_on_disk``):
+    ``"float32"``, the exact path (raw rows ``K``, scored ``K alpha`` in float64, the bits
+    of rows computed in memory); ``"int16"``, whitened rows quantised per row, scored
+    ``Phi beta`` (half the bytes, ~1e-5 on a score: :mod:`wsl_gym.scoring.civ_store`)."""
+
+    def __post_init__(self) -> None:
+        if self.rows not in ROWS_KINDS:
+            raise ValueError(f"CIVConfig.rows must be one of {ROWS_KINDS} (found "
+                             f"{self.rows!r})")
 
 
 @dataclass(frozen=True)
@@ -144,6 +162,18 @@ once per episode, so memory only serves later episodes of one process: with the 
 against 3.50 GB unbounded (``benchmarks/memory.py``)."""
 
 
+ROWS_SHARE, FEATURES_SHARE = 0.75, 0.25
+"""Shares of the disk bound (``WSL_GYM_CIV_CACHE_GB``, default 8 GB) of one scenario's CIV
+cache taken by the rows stores (least recently used slots reused) and by the stitched
+images' RoI files (least recently used deleted, :meth:`CrossImageValidator.prune_features`)."""
+
+PLANNED_DETECTIONS = 200_000
+"""Detections whose planned trials are kept in memory (then forgotten all at once)."""
+
+PRUNE_EVERY = 64
+"""RoI files written between two prunings."""
+
+
 CACHE_SUFFIX = ".npys"
 """Suffix of CIV's cache files: a stitched image's RoI boxes and features, and (with
 ``rows_on_disk``) its boxes, kernel rows and refinement features, as ``.npy`` records one
@@ -215,6 +245,11 @@ class CrossImageValidator:
         if rows_on_disk and self.cache_dir is None:
             raise ValueError("rows_on_disk needs a cache_dir")
         self.rows_on_disk = rows_on_disk
+        self.bound = _bound_bytes()
+        self._store_basis = None
+        self._store_: RowsStore | None = None
+        self._saved = 0
+        self._planned: dict[tuple, list[Trial]] = {}
         self._images: dict[Path, np.ndarray] = {}
         self._rows_basis = None
         self._targets_of: dict[int, list[Frame]] = {}
@@ -254,23 +289,15 @@ class CrossImageValidator:
 
     def _scoring_rows(self, detector: OnlineDetector, frame: Frame, trials: list[Trial]
                       ) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """Per stitched image of ``trials``: RoI boxes (P, 4), kernel rows against the
+        """Per stitched image of ``trials``: RoI boxes (P, 4), raw kernel rows against the
         detector's centres (P, M) and refinement features (P, r). From memory, else from
         the disk cache, else extracted, all missing images in one batch."""
         basis = detector.basis_
         if self._rows_basis is not basis:  # every copy and update of a seed shares its basis
             self._rows_basis, self._rows = basis, _RowsStore(self.memory_bytes)
         rows = {t.key: self._rows[t.key] for t in trials if t.key in self._rows}
-        if self.rows_on_disk:
-            for t in trials:
-                if t.key not in rows and (kept := self._load_rows(basis, t.key)) is not None:
-                    rows[t.key] = kept
-                    self._rows.put(t.key, kept)
-        missing = {t.key: t for t in trials if t.key not in rows}
-        found = {key: self._load(key) for key in missing}
-        todo = [t for key, t in missing.items() if found[key] is None]
-        found.update(self._extract(frame, todo) if self.cache_dir is None
-                     else self._extract_shared(frame, todo))
+        missing = [t for t in trials if t.key not in rows]
+        found = self._features(frame, missing)
         if found:
             feats = np.concatenate([f for _, f in found.values()])
             K, R = basis.scoring_rows(feats, self.extractor.device, whiten=False)
@@ -279,20 +306,73 @@ class CrossImageValidator:
                 stop = start + len(f)
                 rows[key] = boxes, K[start:stop], R[start:stop]
                 self._rows.put(key, rows[key])
-                if self.rows_on_disk:
-                    self._save_rows(basis, key, rows[key])
                 start = stop
         return {t.key: rows[t.key] for t in trials}
 
-    def _rows_path(self, basis, key: str) -> Path:
-        return self.cache_dir / f"rows-{basis.fingerprint}" / f"{key}{CACHE_SUFFIX}"
+    def _features(self, frame: Frame, trials: list[Trial]
+                  ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """RoI boxes and features of the stitched images of ``trials``: from the disk
+        cache, else extracted (all missing images in one batch)."""
+        missing = {t.key: t for t in trials}
+        found = {key: self._load(key) for key in missing}
+        todo = [t for key, t in missing.items() if found[key] is None]
+        found = {key: v for key, v in found.items() if v is not None}
+        found.update(self._extract(frame, todo) if self.cache_dir is None
+                     else self._extract_shared(frame, todo))
+        return found
 
-    def _load_rows(self, basis, key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        return _read_arrays(self._rows_path(basis, key), 3)
+    def store(self, detector: OnlineDetector) -> RowsStore:
+        """The disk store of kernel rows of ``detector``'s basis (``rows_on_disk``)."""
+        basis = detector.basis_
+        if self._store_basis is not basis:
+            kind = self.config.rows
+            path = self.cache_dir / f"rows-{basis.fingerprint}-{kind}"
+            others = sum(p.stat().st_size for p in self.cache_dir.glob("rows-*/slots")
+                         if p.parent != path)
+            capacity = int(self.bound * ROWS_SHARE) - others
+            self._store_ = RowsStore(path, kind, self.extractor.num_proposals,
+                                     basis.n_centers, basis.refine_dims(basis.centers.shape[1]),
+                                     capacity)
+            self._store_basis = basis
+        return self._store_
 
-    def _save_rows(self, basis, key: str, rows: tuple[np.ndarray, np.ndarray, np.ndarray]
-                   ) -> None:
-        _write_arrays(self._rows_path(basis, key), *rows)
+    def _stored_rows(self, detector: OnlineDetector, frame: Frame, trials: list[Trial]
+                     ) -> dict[str, tuple[dict[str, np.ndarray], tuple[int, int] | None]]:
+        """Per stitched image of ``trials``: its arrays in the disk store (``boxes``,
+        ``rows``, ``scale``, ``refine``) and their token (None: not in the store, kept
+        here for this call); missing ones are read or extracted and written there."""
+        store = self.store(detector)
+        out = {}
+        for t in trials:
+            if t.key not in out and (got := store.get(t.key)) is not None:
+                out[t.key] = got
+        if len(out) < len({t.key for t in trials}):
+            store.refresh()  # written by another process since?
+            for t in trials:
+                if t.key not in out and (got := store.get(t.key)) is not None:
+                    out[t.key] = got
+        missing = list({t.key: t for t in trials if t.key not in out}.values())
+        found = self._features(frame, missing)
+        if found:
+            basis = detector.basis_
+            feats = np.concatenate([f for _, f in found.values()])
+            exact = self.config.rows == "float32"
+            K, R = basis.scoring_rows(feats, self.extractor.device, whiten=not exact)
+            start = 0
+            for key, (boxes, f) in found.items():
+                stop = start + len(f)
+                if exact:
+                    rows, scale, refine = K[start:stop], np.ones(stop - start, np.float32), \
+                        R[start:stop]
+                else:
+                    rows, scale = quantise_rows(K[start:stop])
+                    refine = R[start:stop].astype(np.float16)
+                store.put(key, boxes, rows, scale, refine)
+                got = store.get(key)
+                out[key] = got if got is not None else (
+                    {"boxes": boxes, "rows": rows, "scale": scale, "refine": refine}, None)
+                start = stop
+        return out
 
     def _extract(self, frame: Frame, trials: list[Trial]
                  ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -356,13 +436,44 @@ class CrossImageValidator:
     def _load(self, key: str) -> tuple[np.ndarray, np.ndarray] | None:
         if self.cache_dir is None:
             return None
-        return _read_arrays(self.cache_dir / f"{key}{CACHE_SUFFIX}", 2)
+        path = self.cache_dir / f"{key}{CACHE_SUFFIX}"
+        found = _read_arrays(path, 2)
+        if found is not None:
+            try:
+                os.utime(path)  # used: the last to go (prune_features)
+            except FileNotFoundError:
+                pass
+        return found
 
     def _save(self, key: str, boxes: np.ndarray, feats: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray]:
         if self.cache_dir is not None:
             _write_arrays(self.cache_dir / f"{key}{CACHE_SUFFIX}", boxes, feats)
+            self._saved += 1
+            if self._saved % PRUNE_EVERY == 1:
+                self.prune_features()
         return boxes, feats
+
+    def prune_features(self) -> int:
+        """Delete the least recently used stitched images' RoI files of the disk cache
+        until they take at most ``FEATURES_SHARE`` of its bound; returns their bytes."""
+        files = []
+        for entry in os.scandir(self.cache_dir):
+            if entry.name.endswith(CACHE_SUFFIX):
+                try:
+                    st = entry.stat()
+                except FileNotFoundError:
+                    continue
+                files.append((st.st_mtime, st.st_size, entry.path))
+        total = sum(size for _, size, _ in files)
+        limit = int(self.bound * FEATURES_SHARE)
+        if total > limit:
+            for _, size, path in sorted(files):
+                if total <= 0.9 * limit:
+                    break
+                Path(path).unlink(missing_ok=True)
+                total -= size
+        return total
 
     def plan(self, frame_index: int, frame: Frame, detections: Detections
              ) -> tuple[np.ndarray, list[Trial]]:
@@ -379,12 +490,28 @@ class CrossImageValidator:
             targets = self._targets(c)
             if not targets:
                 continue
-            rng = np.random.default_rng((cfg.seed, int(frame_index), c,
-                                         *(int(v) for v in np.round(box))))
-            for _ in range(cfg.trials):
-                target = targets[int(rng.integers(len(targets)))]
-                trials.append(self._plan_trial(frame, k, c, box, target, rng))
+            rounded = tuple(int(v) for v in np.round(box))
+            memo = (int(frame_index), str(frame.image_path), c, rounded)
+            planned = self._planned.get(memo)
+            if planned is None:  # the same draws whenever this detection comes again
+                rng = np.random.default_rng((cfg.seed, int(frame_index), c, *rounded))
+                planned = []
+                for _ in range(cfg.trials):
+                    target = targets[int(rng.integers(len(targets)))]
+                    planned.append(self._plan_trial(frame, 0, c, box, target, rng))
+                if len(self._planned) >= PLANNED_DETECTIONS:
+                    self._planned.clear()
+                self._planned[memo] = planned
+            trials.extend(t if k == 0 else Trial(k, t.label, t.target, t.source_box,
+                                                 t.pasted, t.key) for t in planned)
         return checked, trials
+
+    def _stored_scores(self, detector: OnlineDetector, arrays: dict[str, np.ndarray],
+                       label: int) -> np.ndarray:
+        """Class ``label``'s scores of one stored image's RoIs (``self.config.rows``)."""
+        if self.config.rows == "float32":
+            return detector.kernel_scores(arrays["rows"], label)
+        return quantised_scores(arrays["rows"], arrays["scale"], detector._beta32[:, label])
 
     def trial_success(self, detector: OnlineDetector, trial: Trial, boxes: np.ndarray,
                       scores: np.ndarray, refine_features: np.ndarray) -> bool:
@@ -402,13 +529,28 @@ class CrossImageValidator:
         """CIV of ``frame`` (index ``frame_index`` of its split) and its ``detections``."""
         cfg = self.config
         checked, trials = self.plan(frame_index, frame, detections)
-        rows = self._scoring_rows(detector, frame, trials)
         scores: list[list[float]] = [[] for _ in checked]
-        for t in trials:
-            boxes, K, R = rows[t.key]
-            s = detector.kernel_scores(K, t.label)
-            if self.trial_success(detector, t, boxes, s, R):
-                scores[t.detection].append(float(s.max()))
+        if self.rows_on_disk and trials:
+            for _ in range(3):  # again if another process overwrote a slot being scored
+                scores = [[] for _ in checked]
+                rows = self._stored_rows(detector, frame, trials)
+                for t in trials:
+                    s = self._stored_scores(detector, rows[t.key][0], t.label)
+                    if self.trial_success(detector, t, rows[t.key][0]["boxes"], s,
+                                          rows[t.key][0]["refine"]):
+                        scores[t.detection].append(float(s.max()))
+                if all(tok is None or self._store_.valid(tok) for _, tok in rows.values()):
+                    break
+            else:
+                raise RuntimeError(f"CIV rows store {self._store_.file}: slots overwritten "
+                                   "while scored, three times")
+        else:
+            rows = self._scoring_rows(detector, frame, trials)
+            for t in trials:
+                boxes, K, R = rows[t.key]
+                s = detector.kernel_scores(K, t.label)
+                if self.trial_success(detector, t, boxes, s, R):
+                    scores[t.detection].append(float(s.max()))
         successes = np.array([len(v) for v in scores], dtype=np.int64)
         consistency = np.array([np.mean(v) if v else 0.0 for v in scores])
         passed = successes >= cfg.min_successes

@@ -1,0 +1,329 @@
+"""One memory-mapped store of CIV's stitched images' scoring rows per (scenario, basis).
+
+A store is one file, ``<cache_dir>/rows-<basis fingerprint>-<kind>/slots``: a 4 KiB header
+(JSON: the layout) and fixed-size slots, one stitched image each. A slot holds a 64-byte
+header (a sequence number, the time it was last used, the RoI count, a checksum of the
+payload, the image's 32-character key) and its payload: RoI boxes ``(P, 4)`` float32,
+its kernel rows ``(P, M)``, one scale per row (float32) and refinement features ``(P, r)``.
+The slot headers are the index: a process reads them all when it opens the store (one
+strided read) and again when a key is missing.
+
+``kind`` is :data:`ROWS_KINDS`: ``"float32"`` keeps the raw kernel rows ``K`` and float32
+refinement features (CIV's exact path: the same bits as rows computed in memory, scored
+``K alpha``); ``"int16"`` keeps the whitened rows ``Phi = K T^-1`` quantised per row
+(``Phi_i ~= scale_i * q_i``, ``q_i`` int16, ``scale_i = max |Phi_i| / 32767``) and float16
+refinement features, scored ``scale_i * (q_i . beta_c)`` by a compiled loop reading the
+mapped file directly (whitened rows have norm <= 1, so the rounding moves a score by
+~1e-5: ``benchmarks/civ_scoring.py`` counts the verdicts it changes). Its slot is
+0.76 MB at P = 300, M = 1,000, r = 256 (float32: 1.52 MB).
+
+**Several processes** share a store: writers take ``lock`` (an ``flock``) for the whole
+write; a slot is written under a sequence lock (its number odd while it is written, even
+after), so a reader copying or scoring a slot that is being overwritten sees the number
+change and drops what it read. A reader never takes the lock. **Bounded**: a store holds
+at most ``capacity`` bytes of slots; past it, a new image takes the least recently used
+slot. The file grows by :data:`GROW_SLOTS` slots at a time, its disk space reserved first
+(``posix_fallocate``): a full disk is an ``OSError`` naming the store and its bound, never
+a half-written slot. **Damage** is detected, never scored: a file whose header is not a
+store's, or whose size is not a whole number of slots, is an error naming it; a slot whose
+checksum does not match (checked the first time a process reads that version of it) is
+named in a warning and treated as missing (made again).
+"""
+
+from __future__ import annotations
+
+import json
+import mmap
+import os
+import time
+import warnings
+from pathlib import Path
+
+import numba
+import numpy as np
+
+from wsl_gym._io import file_lock
+
+__all__ = ["ROWS_KINDS", "RowsStore", "quantise_rows", "quantised_scores"]
+
+ROWS_KINDS = ("float32", "int16")
+MAGIC = b"wsl-gym CIV rows store v1\n"
+FILE_HEADER = 4096
+SLOT_HEADER = 64
+GROW_SLOTS = 32
+MIN_SLOTS = 64
+"""Slots a store may always hold, whatever its bound (a bound below it is raised to it)."""
+KEY_BYTES = 32
+_SEQ, _STAMP, _COUNT, _SUM, _KEY = 0, 8, 16, 24, 32  # offsets in a slot header
+
+
+def quantise_rows(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(q: (n, M) int16, scale: (n,) float32)`` with ``phi[i] ~= scale[i] * q[i]``."""
+    phi = np.asarray(phi, dtype=np.float32)
+    peak = np.abs(phi).max(1) if phi.size else np.zeros(len(phi), np.float32)
+    scale = np.where(peak > 0, peak / np.float32(32767), np.float32(1)).astype(np.float32)
+    q = np.rint(phi / scale[:, None])
+    return np.clip(q, -32767, 32767).astype(np.int16), scale
+
+
+@numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+def _qdot(Q: np.ndarray, scale: np.ndarray, b: np.ndarray, out: np.ndarray
+          ) -> None:  # pragma: no cover
+    for i in range(Q.shape[0]):
+        s = np.float32(0.0)
+        for j in range(Q.shape[1]):
+            s += np.float32(Q[i, j]) * b[j]
+        out[i] = s * scale[i]
+
+
+def quantised_scores(q: np.ndarray, scale: np.ndarray, beta: np.ndarray) -> np.ndarray:
+    """``scale[i] * (q[i] . beta)``: ``(n,)`` float32 scores of int16 rows ``q: (n, M)``
+    against one column ``beta: (M,)`` (the same bits however the rows are batched)."""
+    out = np.empty(len(q), dtype=np.float32)
+    _qdot(q, scale, np.ascontiguousarray(beta, dtype=np.float32), out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _checksum(words: np.ndarray) -> np.uint64:  # pragma: no cover
+    """A position-weighted sum of 64-bit words (any changed or moved word changes it)."""
+    s = np.uint64(0x9E3779B97F4A7C15)
+    for i in range(words.shape[0]):
+        s = s * np.uint64(1099511628211) + words[i]
+    return s
+
+
+def _bound_bytes() -> int:
+    """The disk bound of one scenario's CIV cache: ``WSL_GYM_CIV_CACHE_GB`` (default 8)."""
+    value = os.environ.get("WSL_GYM_CIV_CACHE_GB", "8")
+    try:
+        gb = float(value)
+    except ValueError:
+        raise ValueError(f"WSL_GYM_CIV_CACHE_GB must be a number of GB (found {value!r})"
+                         ) from None
+    if not gb > 0:
+        raise ValueError(f"WSL_GYM_CIV_CACHE_GB must be > 0 (found {value!r})")
+    return int(gb * 1e9)
+
+
+class RowsStore:
+    """The store of ``kind`` rows in directory ``path`` for ``P`` RoIs at most, ``M``
+    centres and ``r`` refinement dims, holding at most ``capacity`` bytes of slots.
+    ``get(key)`` gives a slot's arrays (views of the mapped file) and a token for
+    ``valid(token)``, which says whether the slot still holds them; ``put(key, ...)``
+    writes an image."""
+
+    def __init__(self, path: str | Path, kind: str, P: int, M: int, r: int,
+                 capacity: int) -> None:
+        if kind not in ROWS_KINDS:
+            raise ValueError(f"rows kind must be one of {ROWS_KINDS} (found {kind!r})")
+        self.path, self.kind = Path(path), kind
+        self.file, self._lock = self.path / "slots", self.path / "lock"
+        rows_dtype = np.dtype(np.float32 if kind == "float32" else np.int16)
+        refine_dtype = np.dtype(np.float32 if kind == "float32" else np.float16)
+        self.layout = {"kind": kind, "P": int(P), "M": int(M), "r": int(r)}
+        parts = [("boxes", np.float32, (P, 4)), ("rows", rows_dtype, (P, M)),
+                 ("scale", np.float32, (P,)), ("refine", refine_dtype, (P, r))]
+        self._parts, offset = [], SLOT_HEADER
+        for name, dtype, shape in parts:
+            nbytes = int(np.dtype(dtype).itemsize * np.prod(shape))
+            self._parts.append((name, np.dtype(dtype), shape, offset))
+            offset += -(-nbytes // 8) * 8
+        self.slot_bytes = -(-offset // 4096) * 4096
+        self.layout["slot_bytes"] = self.slot_bytes
+        self.capacity = capacity
+        self.max_slots = max(MIN_SLOTS, capacity // self.slot_bytes)
+        self._mm: mmap.mmap | None = None
+        self._slots = 0
+        self._index: dict[bytes, int] = {}
+        self._verified: dict[int, int] = {}
+        self.path.mkdir(parents=True, exist_ok=True)
+        with file_lock(self._lock):
+            if not self.file.exists() or self.file.stat().st_size == 0:
+                header = json.dumps(self.layout).encode()
+                with open(self.file, "wb") as f:
+                    f.write(MAGIC + header + b"\0" * (FILE_HEADER - len(MAGIC) - len(header)))
+        self._check_header()
+        self._refresh(full=True)
+
+    # --- reading ---------------------------------------------------------------------
+
+    def _check_header(self) -> None:
+        with open(self.file, "rb") as f:
+            head = f.read(FILE_HEADER)
+        if len(head) < FILE_HEADER or not head.startswith(MAGIC):
+            raise ValueError(f"CIV rows store {self.file} is damaged (no store header); "
+                             "delete its folder and it is made again")
+        try:
+            found = json.loads(head[len(MAGIC):].rstrip(b"\0"))
+        except ValueError:
+            found = None
+        if found != self.layout:
+            raise ValueError(f"CIV rows store {self.file} has layout {found}, not "
+                             f"{self.layout}; delete its folder and it is made again")
+
+    def _refresh(self, full: bool = False) -> None:
+        """Map the file again if it grew; index the new slots (all of them if ``full``)."""
+        size = self.file.stat().st_size
+        extra = size - FILE_HEADER
+        if extra < 0 or extra % self.slot_bytes:
+            raise ValueError(f"CIV rows store {self.file} is truncated or damaged ({size} "
+                             f"bytes: not a header and whole {self.slot_bytes}-byte slots); "
+                             "delete its folder and it is made again")
+        slots = extra // self.slot_bytes
+        if slots != self._slots or self._mm is None:
+            if self._mm is not None and slots < self._slots:
+                raise ValueError(f"CIV rows store {self.file} shrank while open")
+            if slots:
+                with open(self.file, "r+b") as f:
+                    self._mm = mmap.mmap(f.fileno(), size)
+            start = 0 if full else self._slots
+            self._slots = slots
+        else:
+            start = 0 if full else slots
+        if self._mm is None or start >= slots:
+            return
+        keys = np.ndarray((slots - start,), dtype=f"S{KEY_BYTES}", buffer=self._mm,
+                          offset=FILE_HEADER + start * self.slot_bytes + _KEY,
+                          strides=(self.slot_bytes,))
+        seqs = self._header_view(np.uint64, _SEQ)[start:]
+        for k, (key, seq) in enumerate(zip(keys.tolist(), seqs.tolist(), strict=True)):
+            if key and seq % 2 == 0:
+                self._index[key] = start + k
+
+    def _header_view(self, dtype, offset: int) -> np.ndarray:
+        return np.ndarray((self._slots,), dtype=dtype, buffer=self._mm,
+                          offset=FILE_HEADER + offset, strides=(self.slot_bytes,))
+
+    def _base(self, slot: int) -> int:
+        return FILE_HEADER + slot * self.slot_bytes
+
+    def _field(self, slot: int, offset: int, dtype=np.uint64) -> np.ndarray:
+        return np.ndarray((1,), dtype=dtype, buffer=self._mm, offset=self._base(slot) + offset)
+
+    def _arrays(self, slot: int, n: int) -> dict[str, np.ndarray]:
+        base = self._base(slot)
+        return {name: np.ndarray(shape, dtype=dtype, buffer=self._mm, offset=base + off)[:n]
+                for name, dtype, shape, off in self._parts}
+
+    def _payload_words(self, slot: int) -> np.ndarray:
+        return np.ndarray(((self.slot_bytes - SLOT_HEADER) // 8,), dtype=np.uint64,
+                          buffer=self._mm, offset=self._base(slot) + SLOT_HEADER)
+
+    def __contains__(self, key: str) -> bool:
+        return key.encode() in self._index
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def refresh(self) -> None:
+        """Index what other processes wrote since (a full scan of the slot headers)."""
+        self._refresh(full=True)
+
+    def get(self, key: str) -> tuple[dict[str, np.ndarray], tuple[int, int]] | None:
+        """The arrays of ``key`` (``boxes``, ``rows``, ``scale``, ``refine``: views of the
+        file, valid while ``valid(token)``) and the token; None when it is not here."""
+        k = key.encode()
+        slot = self._index.get(k)
+        if slot is None:
+            return None
+        seq = int(self._field(slot, _SEQ)[0])
+        if seq % 2 or bytes(self._mm[self._base(slot) + _KEY:self._base(slot) + _KEY
+                                     + KEY_BYTES]) != k:
+            del self._index[k]  # overwritten since we looked
+            return None
+        n = int(self._field(slot, _COUNT)[0])
+        if self._verified.get(slot) != seq:
+            if int(_checksum(self._payload_words(slot))) != int(self._field(slot, _SUM)[0]):
+                if int(self._field(slot, _SEQ)[0]) != seq:
+                    return None  # being overwritten: the sum is of a slot in the making
+                warnings.warn(f"CIV rows store {self.file}: slot {slot} ({key}) is damaged "
+                              "(checksum mismatch); it is not used and will be made again",
+                              RuntimeWarning, stacklevel=2)
+                del self._index[k]
+                return None
+            self._verified[slot] = seq
+        self._field(slot, _STAMP, np.float64)[0] = time.time()
+        return self._arrays(slot, n), (slot, seq)
+
+    def _intact(self, slot: int) -> bool:
+        seq = int(self._field(slot, _SEQ)[0])
+        if self._verified.get(slot) == seq:
+            return True
+        ok = int(_checksum(self._payload_words(slot))) == int(self._field(slot, _SUM)[0])
+        if ok:
+            self._verified[slot] = seq
+        return ok
+
+    def valid(self, token: tuple[int, int]) -> bool:
+        """Whether the slot of ``token`` (from :meth:`get`) was not overwritten since."""
+        slot, seq = token
+        return int(self._field(slot, _SEQ)[0]) == seq
+
+    # --- writing ---------------------------------------------------------------------
+
+    def put(self, key: str, boxes: np.ndarray, rows: np.ndarray, scale: np.ndarray,
+            refine: np.ndarray) -> None:
+        """Write an image's arrays (``n <= P`` RoIs) into a free slot, or the least
+        recently used one when the store is full; nothing when ``key`` is here already."""
+        k = key.encode()
+        if len(k) != KEY_BYTES:
+            raise ValueError(f"a store key is {KEY_BYTES} characters (found {key!r})")
+        n = len(boxes)
+        if n > self.layout["P"]:
+            raise ValueError(f"{n} RoIs do not fit a slot of {self.layout['P']}")
+        with file_lock(self._lock):
+            self._refresh(full=True)
+            slot = self._index.get(k)
+            if slot is not None and self._intact(slot):
+                return
+            used = set(self._index.values()) - {slot}
+            free = [s for s in range(self._slots) if s not in used]
+            if slot is not None:  # here but damaged: made again in its slot
+                pass
+            elif free:
+                slot = free[0]
+            elif self._slots < self.max_slots:
+                slot = self._slots
+                self._grow(min(GROW_SLOTS, self.max_slots - self._slots))
+            else:
+                stamps = self._header_view(np.float64, _STAMP)
+                slot = int(np.argmin(stamps))
+            self._write(slot, k, n, boxes, rows, scale, refine)
+
+    def _grow(self, slots: int) -> None:
+        size = FILE_HEADER + (self._slots + slots) * self.slot_bytes
+        fd = os.open(self.file, os.O_RDWR)
+        try:
+            os.posix_fallocate(fd, 0, size)
+        except OSError as error:
+            raise OSError(error.errno, f"CIV rows store {self.file} cannot grow to {size} "
+                          f"bytes ({error.strerror}); its bound is {self.capacity} bytes "
+                          f"(WSL_GYM_CIV_CACHE_GB): free disk space or lower the bound"
+                          ) from None
+        finally:
+            os.close(fd)
+        self._refresh()
+
+    def _write(self, slot: int, k: bytes, n: int, boxes, rows, scale, refine) -> None:
+        old = int(self._field(slot, _SEQ)[0])
+        old_key = bytes(self._mm[self._base(slot) + _KEY:self._base(slot) + _KEY + KEY_BYTES])
+        self._index.pop(old_key, None)
+        seq = old + 1 + (old % 2)  # odd: being written
+        self._field(slot, _SEQ)[0] = seq
+        arrays = self._arrays(slot, self.layout["P"])
+        for name, value in (("boxes", boxes), ("rows", rows), ("scale", scale),
+                            ("refine", refine)):
+            arrays[name][:n] = value
+            arrays[name][n:] = 0
+        self._field(slot, _COUNT)[0] = n
+        self._field(slot, _SUM)[0] = _checksum(self._payload_words(slot))
+        self._field(slot, _STAMP, np.float64)[0] = time.time()
+        self._mm[self._base(slot) + _KEY:self._base(slot) + _KEY + KEY_BYTES] = k
+        self._field(slot, _SEQ)[0] = seq + 1
+        self._index[k] = slot
+        self._verified[slot] = seq + 1
+
+    def nbytes(self) -> int:
+        """Bytes of the store's file."""
+        return self.file.stat().st_size
