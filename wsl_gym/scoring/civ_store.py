@@ -17,10 +17,12 @@ mapped file directly (whitened rows have norm <= 1, so the rounding moves a scor
 ~1e-5: ``benchmarks/civ_scoring.py`` counts the verdicts it changes). Its slot is
 0.76 MB at P = 300, M = 1,000, r = 256 (float32: 1.52 MB).
 
-**Several processes** share a store: writers take ``lock`` (an ``flock``) for the whole
-write; a slot is written under a sequence lock (its number odd while it is written, even
-after), so a reader copying or scoring a slot that is being overwritten sees the number
-change and drops what it read. A reader never takes the lock. **Bounded**: a store holds
+**Several processes** share a store: writers take ``slots.lock`` (an ``flock``) for the
+whole write; a slot is written under a sequence lock (its number odd while it is written,
+even after), so a reader copying or scoring a slot that is being overwritten sees the
+number change and drops what it read. A reader never takes the lock; every process with
+the store open holds ``slots.inuse`` (:class:`~wsl_gym._io.InUse`), so that the scenario's
+cache evictor (:mod:`wsl_gym.cache`) leaves it alone. **Bounded**: a store holds
 at most ``capacity`` bytes of slots; past it, a new image takes the least recently used
 slot. The file grows by :data:`GROW_SLOTS` slots at a time, its disk space reserved first
 (``posix_fallocate``): a full disk is an ``OSError`` naming the store and its bound, never
@@ -42,7 +44,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from wsl_gym._io import file_lock
+from wsl_gym._io import InUse, file_lock
 
 __all__ = ["ROWS_KINDS", "RowsStore", "quantise_rows", "quantised_scores"]
 
@@ -118,7 +120,7 @@ class RowsStore:
         if kind not in ROWS_KINDS:
             raise ValueError(f"rows kind must be one of {ROWS_KINDS} (found {kind!r})")
         self.path, self.kind = Path(path), kind
-        self.file, self._lock = self.path / "slots", self.path / "lock"
+        self.file, self._lock = self.path / "slots", self.path / "slots.lock"
         rows_dtype = np.dtype(np.float32 if kind == "float32" else np.int16)
         refine_dtype = np.dtype(np.float32 if kind == "float32" else np.float16)
         self.layout = {"kind": kind, "P": int(P), "M": int(M), "r": int(r)}
@@ -138,6 +140,8 @@ class RowsStore:
         self._index: dict[bytes, int] = {}
         self._verified: dict[int, int] = {}
         self.path.mkdir(parents=True, exist_ok=True)
+        # held while open: the cache evictor (wsl_gym.cache) leaves a store in use alone
+        self._in_use = InUse.hold(self.path / "slots.inuse")
         with file_lock(self._lock):
             if not self.file.exists() or self.file.stat().st_size == 0:
                 header = json.dumps(self.layout).encode()
