@@ -63,17 +63,18 @@ class StreamLabelingConfig:
     is a skip flagged ``info["invalid_action"]``): for AL agents, which would otherwise
     pseudo-label blindly without CIV. ``report_test``: ``False`` skips the test mAP at the
     episode's end (``info`` then has no ``map_test``; ~0.1 s on a 500-frame test split, which
-    training never reads). ``civ_rows_on_disk``: keep each stitched image's kernel rows
-    on disk beside its RoIs (``features/civ/rows-<basis>/``, ~1.5 MB an image), so later
-    episodes and processes of the same detector seed read them instead of computing them
-    (the same bits; for training full-action agents, whose episodes revisit the same
-    images: the cache grows by GBs). ``device``: where CIV's feature extractor, the kernel rows and
-    the detector's products over many frames run (``"cpu"``, or ``"cuda"`` where torch has
-    a GPU; results move in the last bits across devices). ``observation``: ``"v0"`` (11
-    entries), ``"v1"`` (those and 7 of class coverage, novelty and pace) or ``"v2"`` (v1's
-    and 2 of the budget's size), what the ids ``-v0``, ``-v1`` and ``-v2`` set.
-    ``detector``, ``civ``: their configs (or dicts of their
-    fields, as JSON settings give them).
+    training never reads). ``civ_rows_on_disk`` (default): keep each stitched image's kernel rows
+    on disk in one memory-mapped store per detector seed (``features/civ/rows-<basis>-<kind>/``,
+    0.76 MB an image with ``civ.rows="int16"``, 1.5 MB with the exact ``"float32"``), so
+    later episodes and processes of the same seed score them there instead of computing
+    them again; the whole CIV cache stays under ``WSL_GYM_CIV_CACHE_GB`` (default 8), the
+    least recently used images out (:mod:`wsl_gym.scoring.civ_store`). ``device``: where
+    CIV's feature extractor, the kernel rows and the detector's products over many frames
+    run (``"cpu"``, or ``"cuda"`` where torch has a GPU; results move in the last bits
+    across devices). ``observation``: ``"v0"`` (11 entries), ``"v1"`` (those and 7 of
+    class coverage, novelty and pace) or ``"v2"`` (v1's and 2 of the budget's size), what
+    the ids ``-v0``, ``-v1`` and ``-v2`` set. ``detector``, ``civ``: their configs (or
+    dicts of their fields, as JSON settings give them).
     """
 
     budget: int = 20
@@ -89,7 +90,7 @@ class StreamLabelingConfig:
     cross_validate: bool = True
     allow_pseudo_label: bool = True
     report_test: bool = True
-    civ_rows_on_disk: bool = False
+    civ_rows_on_disk: bool = True
     device: str = "cpu"
     observation: Literal["v0", "v1", "v2"] = "v0"
     detector: DetectorConfig = field(default_factory=DetectorConfig)
