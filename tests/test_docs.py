@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import re
 import shlex
+import sys
+import types
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -120,7 +122,10 @@ def test_python_blocks_run(page: Path, docs_home: Path, tmp_path: Path,
     monkeypatch.setenv("WSL_GYM_HOME", str(docs_home))
     monkeypatch.setenv("CI", "true")
     monkeypatch.chdir(tmp_path)
-    namespace: dict = {"__name__": "__docs__"}
+    # a module of its own, as a user's script or test module is: pickle finds its classes
+    module = types.ModuleType("docs_" + re.sub(r"\W", "_", str(page.relative_to(ROOT))))
+    monkeypatch.setitem(sys.modules, module.__name__, module)
+    namespace = module.__dict__
     for block in blocks(page):
         if block.lang != "python" or (block.marker and block.marker[0] == "skip"):
             continue
