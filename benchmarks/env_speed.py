@@ -53,7 +53,7 @@ def main() -> None:
                         help="civ_rows_on_disk=False: rows computed from the cached RoI "
                              "features, kept in memory only")
     parser.add_argument("--civ-rows", default=None, choices=["float32", "int16"],
-                        help="CIVConfig.rows (default: the env's, int16)")
+                        help="CIVConfig.rows (default: the env's, float32)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     start = time.perf_counter()

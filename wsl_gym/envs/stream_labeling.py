@@ -65,7 +65,7 @@ class StreamLabelingConfig:
     episode's end (``info`` then has no ``map_test``; ~0.1 s on a 500-frame test split, which
     training never reads). ``civ_rows_on_disk`` (default): keep each stitched image's kernel rows
     on disk in one memory-mapped store per detector seed (``features/civ/rows-<basis>-<kind>/``,
-    0.76 MB an image with ``civ.rows="int16"``, 1.5 MB with the exact ``"float32"``), so
+    1.5 MB an image with the exact ``civ.rows="float32"``, 0.76 MB with ``"int16"``), so
     later episodes and processes of the same seed score them there instead of computing
     them again; the whole CIV cache stays under ``WSL_GYM_CIV_CACHE_GB`` (default 8), the
     least recently used images out (:mod:`wsl_gym.scoring.civ_store`). ``device``: where

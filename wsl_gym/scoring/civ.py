@@ -76,11 +76,13 @@ class CIVConfig:
     max_size: float = 0.6
     max_detections: int = 5
     seed: int = 0
-    rows: str = "int16"
+    rows: str = "float32"
     """How the disk store of kernel rows keeps them (``rows_on_disk``):
-    ``"float32"``, the exact path (raw rows ``K``, scored ``K alpha`` in float64, the bits
-    of rows computed in memory); ``"int16"``, whitened rows quantised per row, scored
-    ``Phi beta`` (half the bytes, ~1e-5 on a score: :mod:`wsl_gym.scoring.civ_store`)."""
+    ``"float32"``, the exact path and the default (raw rows ``K``, scored ``K alpha`` in
+    float64, the bits of rows computed in memory); ``"int16"``, an approximation: whitened
+    rows quantised per row, scored ``Phi beta`` (half the bytes, twice as fast to read and
+    score, ~1e-5 on a score: :mod:`wsl_gym.scoring.civ_store`; all trial verdicts the
+    exact path's on ``tiny``, not yet measured on ``large-shift``, so not the default)."""
 
     def __post_init__(self) -> None:
         if self.rows not in ROWS_KINDS:
