@@ -1,7 +1,8 @@
-"""CIV's scoring of stitched images: raw kernel rows scored as ``K alpha`` (what CIV does)
-against the whitened rows the banks hold, ``Phi beta`` (the reference), and the rows
-store's quantised whitened rows (``CIVConfig(rows="int16")``: int16 rows with a scale per
-row, float16 refinement features) against the exact path, on the same stitched images.
+"""CIV's scoring of stitched images: raw kernel rows scored as ``K alpha`` (what CIV does:
+``OnlineDetector.kernel_top``, checked against every RoI scored in float64) against the
+whitened rows the banks hold, ``Phi beta`` (the reference), and the rows store's quantised
+whitened rows (``CIVConfig(rows="int16")``: int16 rows with a scale per row, float16
+refinement features) against the exact path, on the same stitched images.
 
 For two models (the seed, and the seed after ``--queries`` stream frames' ground truth, so
 that more detections are confident), CIV plans its trials on ``--frames`` stream frames
@@ -31,14 +32,15 @@ from wsl_gym.scoring.civ_store import quantise_rows, quantised_scores
 
 
 def verdicts(civ, det, trials, rows, score) -> tuple[np.ndarray, np.ndarray]:
-    """Per trial: success and the top RoI's score, scoring each image with ``score``."""
-    ok, top_scores = [], []
+    """Per trial: success and the top RoI's score, scoring each image with ``score``
+    (``score(rows, label)``: all RoIs' scores, or the top RoI's index and score)."""
+    tops = []
     for t in trials:
-        boxes, K, R = rows[t.key]
-        s = score(K, t.label)
-        ok.append(civ.trial_success(det, t, boxes, s, R))
-        top_scores.append(float(s.max()))
-    return np.array(ok), np.array(top_scores)
+        s = score(rows[t.key][1], t.label)
+        tops.append(s if isinstance(s, tuple) else (int(np.argmax(s)), float(np.max(s))))
+    ok = civ.successes(det, trials, tops, [rows[t.key][0] for t in trials],
+                       [rows[t.key][2] for t in trials])
+    return ok, np.array([score for _, score in tops])
 
 
 def main() -> None:
@@ -63,6 +65,7 @@ def main() -> None:
               "frames": 0, "same frames": 0}
     max_diff, seconds, images = 0.0, {"K alpha": 0.0, "Phi beta": 0.0}, 0
     q_same = {"trials": 0, "frames": 0, "max diff": 0.0}
+    top_same = {"trials": 0, "max diff": 0.0, "rescored": 0, "rows": 0}
     for name, det in (("seed", assets.seed), (f"after {args.queries} queries", later)):
         for i in range(args.frames):
             checked, trials = civ.plan(i, assets.scenario.stream[i], det.predict(stream, i))
@@ -81,7 +84,15 @@ def main() -> None:
             images += len(feats)
             ours = {k: (loaded[k][0], *r) for k, r in zip(loaded, raw, strict=True)}
             ref = {k: (loaded[k][0], *r) for k, r in zip(loaded, whitened, strict=True)}
-            ok, s = verdicts(civ, det, trials, ours, det.kernel_scores)
+            ok, s = verdicts(civ, det, trials, ours, det.kernel_top)
+            ok_64, s_64 = verdicts(civ, det, trials, ours, det.kernel_scores)
+            top_same["trials"] += int((ok == ok_64).sum())
+            for t in trials:  # the rows kernel_top scores again in float64
+                s32 = ours[t.key][1] @ det._alpha32[t.label]
+                top_same["rescored"] += int(
+                    (s32 >= s32.max() - 2 * det._alpha32_bound[t.label]).sum())
+                top_same["rows"] += len(s32)
+            top_same["max diff"] = max(top_same["max diff"], float(np.abs(s - s_64).max()))
             ok_ref, s_ref = verdicts(civ, det, trials, ref,
                                      lambda P, c, d=det: d.score_rows(P)[:, c])
             max_diff = max(max_diff, float(np.abs(s - s_ref).max()))
@@ -111,6 +122,10 @@ def main() -> None:
           f"frame verdicts: {totals['same frames']} of {totals['frames']}; "
           f"largest |top score difference| {max_diff:.2e}")
     n_t, n_f = max(totals["trials"], 1), max(totals["frames"], 1)
+    print(f"kernel_top (a float32 product, float64 near the top) against every RoI in "
+          f"float64 (kernel_scores): identical trial verdicts {top_same['trials']} of "
+          f"{totals['trials']}; largest |top score difference| {top_same['max diff']:.2e}; "
+          f"rows rescored in float64 {100 * top_same['rescored'] / max(top_same['rows'], 1):.1f}%")
     print(f"rows int16 (CIVConfig(rows='int16')) against the exact path (K alpha, float64): "
           f"identical trial verdicts {100 * q_same['trials'] / n_t:.2f}% "
           f"({q_same['trials']} of {totals['trials']}), frame verdicts "

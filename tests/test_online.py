@@ -310,6 +310,37 @@ def test_raw_kernel_rows_times_alpha_are_the_whitened_scores(seeded, stream):
         np.testing.assert_allclose(scores, phi64.numpy() @ beta[:, c], rtol=0, atol=1e-9)
 
 
+def test_kernel_top_is_the_float64_argmax_and_max_of_every_roi(seeded, stream):
+    """``kernel_top`` (a float32 product, float64 near the top) gives the row and score of
+    ``kernel_scores`` (every RoI in float64), ties included (the first row wins)."""
+    scenario, feats, det = seeded
+    updated = _updated(det, stream, range(0, 30, 2))
+    rng = np.random.default_rng(0)
+    for i in (0, 5, 9):
+        K, _ = updated.basis_.scoring_rows(stream.proposals(i)[1], whiten=False)
+        tied = np.concatenate([K[rng.permutation(len(K))[:5]], K])  # each top row twice
+        for rows in (K, tied, K[:1]):
+            for c in range(updated.alpha_.shape[1]):
+                full = updated.kernel_scores(rows, c)
+                top, score = updated.kernel_top(rows, c)
+                assert top == int(np.argmax(full))
+                assert score == pytest.approx(full[top], rel=0, abs=1e-12)
+
+
+def test_refine_of_a_batch_is_each_box_refined_alone(seeded, stream):
+    scenario, feats, det = seeded
+    updated = _updated(det, stream, range(0, 30, 2))
+    boxes, X = stream.proposals(3)
+    R = updated.basis_.refine_features(X[:12])
+    labels = np.arange(12) % updated.alpha_.shape[1]
+    widths, heights = np.full(12, 320) - np.arange(12) * 20, np.full(12, 240)
+    batch = updated.refine(R, boxes[:12], labels, widths, heights)
+    for j in range(12):
+        np.testing.assert_array_equal(batch[j], updated.refine(
+            R[j:j + 1], boxes[j:j + 1], int(labels[j]), int(widths[j]), int(heights[j]))[0])
+    assert (batch[:, 2] <= widths - 1).all()
+
+
 def test_bad_inputs_are_named(seeded, stream, tiny_features):
     scenario, feats, det = seeded
     with pytest.raises(NotFittedError):

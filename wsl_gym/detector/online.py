@@ -277,12 +277,29 @@ class OnlineDetector:
         # scores are Phi beta (FeatureBasis.phi); C order: numpy's matmul takes its slow,
         # non-BLAS loop on a transposed operand
         self._beta32 = np.ascontiguousarray(beta.numpy(), dtype=np.float32)
+        self._set_alpha32()
+
+    def _set_alpha32(self) -> None:
+        """``alpha_``'s columns in float32 (``(k, M)``, C order) and, per class, a bound on
+        ``|K alpha32 - K alpha|`` in float32 arithmetic for kernel rows ``K`` in [0, 1]:
+        the rounding of ``alpha`` plus ``gamma_M`` times its 1-norm (every summation order
+        of an M-term float32 dot product, FMA or not, is within that), with float64's own
+        ``gamma_M`` on top (:meth:`kernel_top`)."""
+        alpha = self.alpha_.T
+        self._alpha32 = np.ascontiguousarray(alpha, dtype=np.float32)
+        m = alpha.shape[1]
+        gamma32 = m * 2.0**-24 / (1 - m * 2.0**-24)
+        gamma64 = m * 2.0**-53 / (1 - m * 2.0**-53)
+        self._alpha32_bound = (np.abs(alpha - self._alpha32).sum(1)
+                               + (gamma32 + gamma64) * np.abs(alpha).sum(1) * 1.01)
 
     def __setstate__(self, state: dict) -> None:
         vars(self).update(state)
         if "alpha_" in state and "_beta32" not in state:  # pickled before scores were Phi beta
             beta = self.basis_.T @ torch.from_numpy(self.alpha_)
             self._beta32 = np.ascontiguousarray(beta.numpy(), dtype=np.float32)
+        if "alpha_" in state and "_alpha32" not in state:  # pickled before kernel_top
+            self._set_alpha32()
 
     def _max_score(self, K: np.ndarray) -> np.ndarray:
         return (rows_matmul(K, self._beta32).max(1, initial=-np.inf) if len(K)
@@ -402,13 +419,37 @@ class OnlineDetector:
         self._check_fitted()
         return np.asarray(K, dtype=np.float64) @ self.alpha_[:, label]
 
-    def refine(self, refine_features: np.ndarray, boxes: np.ndarray, label: int, width: int,
-               height: int) -> np.ndarray:
-        """Boxes ``(n, 4)`` moved by class ``label``'s regressor and clipped to the image;
-        ``refine_features`` are ``basis_.refine_features(X)`` of their raw features."""
+    def kernel_top(self, K: np.ndarray, label: int) -> tuple[int, float]:
+        """The row of raw kernel rows ``K: (n >= 1, M)`` float32 that scores highest for
+        class ``label`` and its score: ``argmax`` and ``max`` of :meth:`kernel_scores`
+        (float64; the first row of a tie), at the cost of a float32 product. The float32
+        scores are within a proven bound of the float64 ones (``K`` in [0, 1], a Gaussian
+        kernel's values), so only the rows within twice that bound of the float32 top can
+        be the float64 top; those few are scored again in float64."""
         self._check_fitted()
-        refined = self.refiner_.predict(refine_features, boxes, np.full(len(boxes), label))
-        return clip_boxes(refined, width, height)
+        s = np.asarray(K) @ self._alpha32[label]
+        near = np.flatnonzero(s >= s.max() - 2 * self._alpha32_bound[label])
+        exact = np.asarray(K[near], dtype=np.float64) @ self.alpha_[:, label]
+        k = int(np.argmax(exact))
+        return int(near[k]), float(exact[k])
+
+    def refine(self, refine_features: np.ndarray, boxes: np.ndarray, label, width,
+               height) -> np.ndarray:
+        """Boxes ``(n, 4)`` moved by class ``label``'s regressor and clipped to the image
+        ``width`` x ``height``; ``refine_features`` are ``basis_.refine_features(X)`` of
+        their raw features. ``label``, ``width`` and ``height`` are one value for every box
+        or ``(n,)`` arrays, one per box (each box is moved as it would be alone)."""
+        self._check_fitted()
+        n = len(boxes)
+        refined = self.refiner_.predict(refine_features, boxes,
+                                        np.broadcast_to(np.asarray(label), (n,)))
+        if np.ndim(width) == 0 and np.ndim(height) == 0:
+            return clip_boxes(refined, int(width), int(height))
+        w = np.broadcast_to(np.asarray(width, dtype=np.float64), (n,))
+        h = np.broadcast_to(np.asarray(height, dtype=np.float64), (n,))
+        if n and min(w.min(), h.min()) < 1:
+            raise ValueError("width and height must be >= 1")
+        return np.clip(refined, 0, np.stack([w - 1, h - 1, w - 1, h - 1], axis=1))
 
     def _check_bank(self, bank: FrameBank) -> None:
         self._check_fitted()

@@ -45,7 +45,7 @@ import cv2
 import numpy as np
 
 from wsl_gym._io import Claim, atomic_write_bytes
-from wsl_gym.data.boxes import box_iou
+from wsl_gym.data.boxes import paired_box_iou
 from wsl_gym.data.images import read_image
 from wsl_gym.data.scenario import Frame
 from wsl_gym.detector.bank import Detections
@@ -508,51 +508,69 @@ class CrossImageValidator:
                                                  t.pasted, t.key) for t in planned)
         return checked, trials
 
-    def _stored_scores(self, detector: OnlineDetector, arrays: dict[str, np.ndarray],
-                       label: int) -> np.ndarray:
-        """Class ``label``'s scores of one stored image's RoIs (``self.config.rows``)."""
+    def _stored_top(self, detector: OnlineDetector, arrays: dict[str, np.ndarray],
+                    label: int) -> tuple[int, float]:
+        """The top RoI of one stored image for class ``label`` and its score
+        (``self.config.rows``)."""
         if self.config.rows == "float32":
-            return detector.kernel_scores(arrays["rows"], label)
-        return quantised_scores(arrays["rows"], arrays["scale"], detector._beta32[:, label])
+            return detector.kernel_top(arrays["rows"], label)
+        s = quantised_scores(arrays["rows"], arrays["scale"], detector._beta32[:, label])
+        top = int(np.argmax(s))
+        return top, float(s[top])
 
-    def trial_success(self, detector: OnlineDetector, trial: Trial, boxes: np.ndarray,
-                      scores: np.ndarray, refine_features: np.ndarray) -> bool:
-        """Whether ``trial`` succeeds, from its stitched image's RoI ``boxes``, their
-        ``scores`` for the trial's class and their ``refine_features``: the top RoI
-        scores above the threshold and its refined box overlaps the pasted one."""
-        top = int(np.argmax(scores))
-        refined = detector.refine(refine_features[top:top + 1], boxes[top:top + 1],
-                                  trial.label, trial.target.width, trial.target.height)
-        return bool(scores[top] > self.config.threshold
-                    and box_iou(refined, trial.pasted[None])[0, 0] > self.config.iou)
+    def successes(self, detector: OnlineDetector, trials: Sequence[Trial],
+                  tops: Sequence[tuple[int, float]], boxes: Sequence[np.ndarray],
+                  refine_features: Sequence[np.ndarray]) -> np.ndarray:
+        """Per trial, ``(n,)`` bool: whether it succeeds, from its stitched image's top
+        RoI for the trial's class (``tops``: index and score), that image's RoI ``boxes``
+        and ``refine_features``: the top RoI scores above the threshold and its refined box
+        overlaps the pasted one. The top RoIs above the threshold are refined in one batch
+        (each as it would be alone)."""
+        cfg = self.config
+        out = np.zeros(len(trials), dtype=bool)
+        above = [k for k, (_, score) in enumerate(tops) if score > cfg.threshold]
+        if above:
+            rows = [tops[k][0] for k in above]
+            refined = detector.refine(
+                np.stack([refine_features[k][r] for k, r in zip(above, rows, strict=True)]),
+                np.stack([boxes[k][r] for k, r in zip(above, rows, strict=True)]),
+                [trials[k].label for k in above], [trials[k].target.width for k in above],
+                [trials[k].target.height for k in above])
+            pasted = np.stack([trials[k].pasted for k in above])
+            out[above] = paired_box_iou(refined, pasted) > cfg.iou
+        return out
 
     def validate(self, detector: OnlineDetector, frame_index: int, frame: Frame,
                  detections: Detections) -> CIVResult:
         """CIV of ``frame`` (index ``frame_index`` of its split) and its ``detections``."""
         cfg = self.config
         checked, trials = self.plan(frame_index, frame, detections)
-        scores: list[list[float]] = [[] for _ in checked]
+        tops: list[tuple[int, float]] = []
+        ok = np.zeros(0, dtype=bool)
         if self.rows_on_disk and trials:
             for _ in range(3):  # again if another process overwrote a slot being scored
-                scores = [[] for _ in checked]
                 rows = self._stored_rows(detector, frame, trials)
-                for t in trials:
-                    s = self._stored_scores(detector, rows[t.key][0], t.label)
-                    if self.trial_success(detector, t, rows[t.key][0]["boxes"], s,
-                                          rows[t.key][0]["refine"]):
-                        scores[t.detection].append(float(s.max()))
+                arrays = [rows[t.key][0] for t in trials]
+                tops = [self._stored_top(detector, a, t.label)
+                        for t, a in zip(trials, arrays, strict=True)]
+                ok = self.successes(detector, trials, tops, [a["boxes"] for a in arrays],
+                                    [a["refine"] for a in arrays])
                 if all(tok is None or self._store_.valid(tok) for _, tok in rows.values()):
                     break
             else:
                 raise RuntimeError(f"CIV rows store {self._store_.file}: slots overwritten "
                                    "while scored, three times")
-        else:
+        elif trials:
             rows = self._scoring_rows(detector, frame, trials)
-            for t in trials:
-                boxes, K, R = rows[t.key]
-                s = detector.kernel_scores(K, t.label)
-                if self.trial_success(detector, t, boxes, s, R):
-                    scores[t.detection].append(float(s.max()))
+            arrays = [rows[t.key] for t in trials]
+            tops = [detector.kernel_top(K, t.label)
+                    for t, (_, K, _) in zip(trials, arrays, strict=True)]
+            ok = self.successes(detector, trials, tops, [a[0] for a in arrays],
+                                [a[2] for a in arrays])
+        scores: list[list[float]] = [[] for _ in checked]
+        for t, success, (_, score) in zip(trials, ok, tops, strict=True):
+            if success:
+                scores[t.detection].append(score)
         successes = np.array([len(v) for v in scores], dtype=np.int64)
         consistency = np.array([np.mean(v) if v else 0.0 for v in scores])
         passed = successes >= cfg.min_successes
