@@ -21,7 +21,7 @@ from wsl_gym.detector.protocol import seed_detector
 from wsl_gym.features.extractor import FeatureExtractor
 from wsl_gym.scoring import CIVConfig, CrossImageValidator, paste
 from wsl_gym.scoring.civ import _RowsStore
-from wsl_gym.scoring.civ_store import RowsStore, quantise_rows
+from wsl_gym.scoring.civ_store import OLD_MAGICS, RowsStore, _checksum, quantise_rows
 
 
 @pytest.mark.parametrize(("size", "expected"), [(50, 50), (90, 60), (10, 60)])
@@ -369,6 +369,33 @@ def test_a_truncated_or_damaged_rows_store_is_named_not_trusted(tmp_path):
     with pytest.raises(ValueError, match="layout"):
         _write_keys(tmp_path / "other", [0])
         RowsStore(tmp_path / "other", "int16", 7, 17, 5, capacity=10**9)
+
+
+def test_the_slot_checksum_changes_with_any_changed_or_moved_word():
+    words = np.random.default_rng(0).integers(0, 2**63, size=1003, dtype=np.uint64)
+    base = _checksum(words)
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        changed = words.copy()
+        i = int(rng.integers(len(words)))
+        changed[i] ^= np.uint64(1) << np.uint64(rng.integers(64))
+        assert _checksum(changed) != base
+        moved = words.copy()
+        j = min(len(words) - 1, i + int(rng.choice([1, 2, 3, 4, 8, 37])))
+        moved[[i, j]] = moved[[j, i]]
+        assert i == j or _checksum(moved) != base
+    assert _checksum(words.copy()) == base
+
+
+def test_a_store_of_an_older_format_is_refused_naming_how_to_free_it(tmp_path):
+    path = tmp_path / "rows-d-int16"
+    _write_keys(path, range(2))
+    file = path / "slots"
+    data = bytearray(file.read_bytes())
+    data[:len(OLD_MAGICS[0])] = OLD_MAGICS[0]
+    file.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=f"{file}.*older.*wsl-gym cache clear --civ"):
+        RowsStore(path, "int16", 7, 16, 5, capacity=10**9)
 
 
 def test_a_full_disk_is_an_error_naming_the_store_and_its_bound(tmp_path, monkeypatch):

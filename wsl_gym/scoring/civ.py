@@ -45,6 +45,7 @@ import cv2
 import numpy as np
 
 from wsl_gym._io import Claim, atomic_write_bytes
+from wsl_gym._threads import over_ranges
 from wsl_gym.data.boxes import paired_box_iou
 from wsl_gym.data.images import read_image
 from wsl_gym.data.scenario import Frame
@@ -180,6 +181,20 @@ CACHE_SUFFIX = ".npys"
 """Suffix of CIV's cache files: a stitched image's RoI boxes and features, and (with
 ``rows_on_disk``) its boxes, kernel rows and refinement features, as ``.npy`` records one
 after another (``np.load`` on the open file reads them in turn)."""
+
+
+PARALLEL_TRIALS = 2
+"""Stitched images per thread, at least, when a frame's trials are read and scored over
+torch's threads (:func:`~wsl_gym._threads.over_ranges`): each is a pass over ~1.5 MB."""
+
+
+def _each(fn, items) -> list:
+    """``[fn(x) for x in items]``, its items split over torch's threads (compiled loops
+    and BLAS products, which release the GIL); the same results in the same order."""
+    items = list(items)
+    parts = over_ranges(lambda lo, hi: [fn(x) for x in items[lo:hi]], len(items),
+                        PARALLEL_TRIALS)
+    return [x for part in parts for x in part]
 
 
 def _read_arrays(path: Path, count: int) -> tuple[np.ndarray, ...] | None:
@@ -344,11 +359,11 @@ class CrossImageValidator:
         ``rows``, ``scale``, ``refine``) and their token (None: not in the store, kept
         here for this call); missing ones are read or extracted and written there."""
         store = self.store(detector)
-        out = {}
-        for t in trials:
-            if t.key not in out and (got := store.get(t.key)) is not None:
-                out[t.key] = got
-        if len(out) < len({t.key for t in trials}):
+        keys = list(dict.fromkeys(t.key for t in trials))
+        # a process's first read of a slot checks its checksum: a pass over its pages
+        out = {k: got for k, got in zip(keys, _each(store.get, keys), strict=True)
+               if got is not None}
+        if len(out) < len(keys):
             store.refresh()  # written by another process since?
             for t in trials:
                 if t.key not in out and (got := store.get(t.key)) is not None:
@@ -551,8 +566,8 @@ class CrossImageValidator:
             for _ in range(3):  # again if another process overwrote a slot being scored
                 rows = self._stored_rows(detector, frame, trials)
                 arrays = [rows[t.key][0] for t in trials]
-                tops = [self._stored_top(detector, a, t.label)
-                        for t, a in zip(trials, arrays, strict=True)]
+                tops = _each(lambda k, a=arrays: self._stored_top(
+                    detector, a[k], trials[k].label), range(len(trials)))
                 ok = self.successes(detector, trials, tops, [a["boxes"] for a in arrays],
                                     [a["refine"] for a in arrays])
                 if all(tok is None or self._store_.valid(tok) for _, tok in rows.values()):
@@ -563,8 +578,8 @@ class CrossImageValidator:
         elif trials:
             rows = self._scoring_rows(detector, frame, trials)
             arrays = [rows[t.key] for t in trials]
-            tops = [detector.kernel_top(K, t.label)
-                    for t, (_, K, _) in zip(trials, arrays, strict=True)]
+            tops = _each(lambda k, a=arrays: detector.kernel_top(a[k][1], trials[k].label),
+                         range(len(trials)))
             ok = self.successes(detector, trials, tops, [a[0] for a in arrays],
                                 [a[2] for a in arrays])
         scores: list[list[float]] = [[] for _ in checked]

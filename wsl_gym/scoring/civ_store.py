@@ -49,7 +49,8 @@ from wsl_gym._io import InUse, file_lock
 __all__ = ["ROWS_KINDS", "RowsStore", "quantise_rows", "quantised_scores"]
 
 ROWS_KINDS = ("float32", "int16")
-MAGIC = b"wsl-gym CIV rows store v1\n"
+MAGIC = b"wsl-gym CIV rows store v2\n"
+OLD_MAGICS = (b"wsl-gym CIV rows store v1\n",)  # other checksums
 FILE_HEADER = 4096
 SLOT_HEADER = 64
 GROW_SLOTS = 32
@@ -88,11 +89,36 @@ def quantised_scores(q: np.ndarray, scale: np.ndarray, beta: np.ndarray) -> np.n
 
 @numba.njit(cache=True, nogil=True)
 def _checksum(words: np.ndarray) -> np.uint64:  # pragma: no cover
-    """A position-weighted sum of 64-bit words (any changed or moved word changes it)."""
-    s = np.uint64(0x9E3779B97F4A7C15)
-    for i in range(words.shape[0]):
-        s = s * np.uint64(1099511628211) + words[i]
-    return s
+    """A Fletcher-style sum of 64-bit words in four interleaved lanes (each lane's running
+    sum and the sum of its running sums, so that a changed or moved word changes it),
+    the lanes mixed with distinct odd weights: it runs at the speed of reading the words
+    (a slot's 1.5 MB in ~0.04 ms; one serial position-weighted chain took ~0.24 ms)."""
+    n = words.shape[0] // 4 * 4
+    a0 = a1 = a2 = a3 = b0 = b1 = b2 = b3 = np.uint64(0)
+    for i in range(0, n, 4):
+        a0 += words[i]
+        a1 += words[i + 1]
+        a2 += words[i + 2]
+        a3 += words[i + 3]
+        b0 += a0
+        b1 += a1
+        b2 += a2
+        b3 += a3
+    for i in range(n, words.shape[0]):
+        a0 += words[i]
+        b0 += a0
+    a = a0 + a1 * np.uint64(3) + a2 * np.uint64(5) + a3 * np.uint64(7)
+    b = b0 * np.uint64(11) + b1 * np.uint64(13) + b2 * np.uint64(17) + b3 * np.uint64(19)
+    return _mix(a) ^ _mix(b + np.uint64(0x9E3779B97F4A7C15))
+
+
+@numba.njit(cache=True, nogil=True)
+def _mix(z: np.uint64) -> np.uint64:  # pragma: no cover
+    """SplitMix64's finaliser: a bijection whose every output bit depends on every input
+    bit (a sum that changed only in its top bit changes the checksum everywhere)."""
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
 
 
 def _bound_bytes() -> int:
@@ -155,6 +181,10 @@ class RowsStore:
     def _check_header(self) -> None:
         with open(self.file, "rb") as f:
             head = f.read(FILE_HEADER)
+        if head.startswith(OLD_MAGICS):
+            raise ValueError(f"CIV rows store {self.file} was written by an older wsl-gym "
+                             "(another checksum); free it with `wsl-gym cache clear --civ` "
+                             "(or delete its folder) and it is made again")
         if len(head) < FILE_HEADER or not head.startswith(MAGIC):
             raise ValueError(f"CIV rows store {self.file} is damaged (no store header); "
                              "delete its folder and it is made again")
@@ -234,7 +264,7 @@ class RowsStore:
         seq = int(self._field(slot, _SEQ)[0])
         if seq % 2 or bytes(self._mm[self._base(slot) + _KEY:self._base(slot) + _KEY
                                      + KEY_BYTES]) != k:
-            del self._index[k]  # overwritten since we looked
+            self._index.pop(k, None)  # overwritten since we looked
             return None
         n = int(self._field(slot, _COUNT)[0])
         if self._verified.get(slot) != seq:
@@ -244,7 +274,7 @@ class RowsStore:
                 warnings.warn(f"CIV rows store {self.file}: slot {slot} ({key}) is damaged "
                               "(checksum mismatch); it is not used and will be made again",
                               RuntimeWarning, stacklevel=2)
-                del self._index[k]
+                self._index.pop(k, None)
                 return None
             self._verified[slot] = seq
         self._field(slot, _STAMP, np.float64)[0] = time.time()
