@@ -7,7 +7,9 @@ computes the seed's kernel rows once per seed (cached on disk and memory-mapped 
 Reference in the same process: the skip-only policy (no retrains, no labels), the floor
 of the env's per-step cost. Goals: >= 1,000 steps/s for ``--window 300 --budget 10
 --query-only`` (the regime the learned agents train in: 300-frame windows, no pseudo-labels,
-no CIV) and >= 200 steps/s over the whole stream with CIV and pseudo-labels.
+no CIV) and >= 300 steps/s warm with CIV and pseudo-labels (``--window 300 --budget 20
+--no-test-report``, run twice: the second run reads every stitched image from the disk
+cache the first one filled).
 
     python benchmarks/env_speed.py [--scenario large-shift] [--episodes 2] [--query-only]
         [--observation v1] [--civ-rows-in-memory] [--civ-rows float32|int16]
@@ -76,7 +78,7 @@ def main() -> None:
     rate = total_steps / total_seconds
     steps, seconds = run(env, "skip", 99)
     floor = steps / seconds
-    goal = 1000 if args.query_only else 200
+    goal = 1000 if args.query_only else 300
     print(f"random policy: {rate:.0f} steps/s over {args.episodes} episodes (goal {goal}; "
           f"slowest episode {min(rates):.0f}); skip-only {floor:.0f} steps/s "
           f"(ratio {rate / floor:.2f})")
