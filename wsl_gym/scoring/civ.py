@@ -79,11 +79,13 @@ class CIVConfig:
     seed: int = 0
     rows: str = "float32"
     """How the disk store of kernel rows keeps them (``rows_on_disk``):
-    ``"float32"``, the exact path and the default (raw rows ``K``, scored ``K alpha`` in
-    float64, the bits of rows computed in memory); ``"int16"``, an approximation: whitened
-    rows quantised per row, scored ``Phi beta`` (half the bytes, twice as fast to read and
-    score, ~1e-5 on a score: :mod:`wsl_gym.scoring.civ_store`; all trial verdicts the
-    exact path's on ``tiny``, not yet measured on ``large-shift``, so not the default)."""
+    ``"float32"``, the exact path and the default (raw rows ``K``, the bits of rows
+    computed in memory, their top RoI and its score ``K alpha`` in float64:
+    :meth:`~wsl_gym.detector.online.OnlineDetector.kernel_top`); ``"int16"``, an
+    approximation: whitened rows quantised per row, scored ``Phi beta`` (half the bytes,
+    twice as fast to read and score, up to 5.6e-4 on a top score; every trial and frame
+    verdict the exact path's on ``large-shift``'s first 300 stream frames,
+    ``benchmarks/civ_scoring.py``; not the default, which stays exact)."""
 
     def __post_init__(self) -> None:
         if self.rows not in ROWS_KINDS:

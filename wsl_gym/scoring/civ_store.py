@@ -13,9 +13,9 @@ refinement features (CIV's exact path: the same bits as rows computed in memory,
 ``K alpha``); ``"int16"`` keeps the whitened rows ``Phi = K T^-1`` quantised per row
 (``Phi_i ~= scale_i * q_i``, ``q_i`` int16, ``scale_i = max |Phi_i| / 32767``) and float16
 refinement features, scored ``scale_i * (q_i . beta_c)`` by a compiled loop reading the
-mapped file directly (whitened rows have norm <= 1, so the rounding moves a score by
-~1e-5: ``benchmarks/civ_scoring.py`` counts the verdicts it changes). Its slot is
-0.76 MB at P = 300, M = 1,000, r = 256 (float32: 1.52 MB).
+mapped file directly (whitened rows have norm <= 1, so the rounding moves a top score
+by up to 5.6e-4 on large-shift: ``benchmarks/civ_scoring.py`` counts the verdicts it
+changes). Its slot is 0.76 MB at P = 300, M = 1,000, r = 256 (float32: 1.52 MB).
 
 **Several processes** share a store: writers take ``slots.lock`` (an ``flock``) for the
 whole write; a slot is written under a sequence lock (its number odd while it is written,
