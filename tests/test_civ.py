@@ -427,3 +427,24 @@ def test_the_features_files_are_pruned_to_their_share_of_the_bound(setting, tmp_
     monkeypatch.setenv("WSL_GYM_CIV_CACHE_GB", "x")
     with pytest.raises(ValueError, match="WSL_GYM_CIV_CACHE_GB"):
         CrossImageValidator(extractor, scenario.labeled)
+
+
+def test_the_civ_bound_is_what_the_seed_caches_leave_of_the_one_bound(setting, tmp_path,
+                                                                     monkeypatch):
+    scenario, _, det, extractor = setting
+    features = tmp_path / "features"
+    (features / "civ").mkdir(parents=True)
+    (features / "seed-detector-0123456789abcdef.stream.kernel.npy").write_bytes(b"x" * 3000)
+    (features / "seed-detector-0123456789abcdef.pkl").write_bytes(b"x" * 1000)
+    (features / "seed-detector-0123456789abcdef.stream.lock").touch()
+    (features / "stream.roi_features.npy").write_bytes(b"x" * 5000)  # prepared: not a seed
+    monkeypatch.setenv("WSL_GYM_CACHE_GB", "0.00001")  # 10 kB in all
+    monkeypatch.setenv("WSL_GYM_CIV_CACHE_GB", "0.000008")
+    civ = CrossImageValidator(extractor, scenario.labeled, CIVConfig(), features / "civ")
+    assert civ.bound == 10_000 - 4000
+    monkeypatch.setenv("WSL_GYM_CIV_CACHE_GB", "0.000002")  # its own bound is lower
+    assert CrossImageValidator(extractor, scenario.labeled, CIVConfig(),
+                               features / "civ").bound == 2000
+    monkeypatch.setenv("WSL_GYM_CACHE_GB", "0.000003")  # the seeds take it all
+    assert CrossImageValidator(extractor, scenario.labeled, CIVConfig(),
+                               features / "civ").bound == 0

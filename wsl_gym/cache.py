@@ -32,7 +32,7 @@ from pathlib import Path
 from wsl_gym._io import file_lock, unused
 
 __all__ = ["CACHE_BUDGET", "CacheEntry", "cache_budget", "clear", "enforce", "evict",
-           "format_size", "gigabytes", "scan", "scan_features"]
+           "format_size", "gigabytes", "scan", "scan_features", "seed_bytes"]
 
 CACHE_BUDGET = "WSL_GYM_CACHE_GB"
 CIV_DIR = "civ"
@@ -95,6 +95,23 @@ def gigabytes(variable: str, default: str) -> int:
     if not 0 <= gb < float("inf"):
         raise ValueError(f"{variable} must be a number of GB >= 0 (found {text!r})")
     return int(gb * 1e9)
+
+
+def seed_bytes(features: Path) -> int:
+    """Bytes of the seed caches (detectors and their kernel rows) in the scenario folder
+    ``features/`` (0 when there is none)."""
+    total = 0
+    try:
+        entries = list(os.scandir(features))
+    except FileNotFoundError:
+        return 0
+    for entry in entries:
+        if _SEED_FILE.match(entry.name) and _is_data(entry.name):
+            try:
+                total += entry.stat().st_size
+            except FileNotFoundError:
+                pass
+    return total
 
 
 def format_size(size: float) -> str:

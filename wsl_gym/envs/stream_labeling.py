@@ -67,8 +67,9 @@ class StreamLabelingConfig:
     on disk in one memory-mapped store per detector seed (``features/civ/rows-<basis>-<kind>/``,
     1.5 MB an image with the exact ``civ.rows="float32"``, 0.76 MB with ``"int16"``), so
     later episodes and processes of the same seed score them there instead of computing
-    them again; the whole CIV cache stays under ``WSL_GYM_CIV_CACHE_GB`` (default 8), the
-    least recently used images out (:mod:`wsl_gym.scoring.civ_store`). ``device``: where
+    them again; the whole CIV cache stays within what the scenario's seed caches leave of
+    ``WSL_GYM_CACHE_GB`` (10), at most ``WSL_GYM_CIV_CACHE_GB`` (8), the least recently
+    used images out (:mod:`wsl_gym.scoring.civ_store`). ``device``: where
     CIV's feature extractor, the kernel rows and the detector's products over many frames
     run (``"cpu"``, or ``"cuda"`` where torch has a GPU; results move in the last bits
     across devices). ``observation``: ``"v0"`` (11 entries), ``"v1"`` (those and 7 of

@@ -54,7 +54,7 @@ from wsl_gym.detector.online import OnlineDetector
 from wsl_gym.scoring.civ_store import (
     ROWS_KINDS,
     RowsStore,
-    _bound_bytes,
+    civ_bound,
     quantise_rows,
     quantised_scores,
 )
@@ -264,7 +264,7 @@ class CrossImageValidator:
         if rows_on_disk and self.cache_dir is None:
             raise ValueError("rows_on_disk needs a cache_dir")
         self.rows_on_disk = rows_on_disk
-        self.bound = _bound_bytes()
+        self.bound = civ_bound(self.cache_dir)
         self._store_basis = None
         self._store_: RowsStore | None = None
         self._saved = 0

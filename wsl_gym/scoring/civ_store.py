@@ -45,6 +45,7 @@ import numba
 import numpy as np
 
 from wsl_gym._io import InUse, file_lock
+from wsl_gym.cache import cache_budget, seed_bytes
 
 __all__ = ["ROWS_KINDS", "RowsStore", "quantise_rows", "quantised_scores"]
 
@@ -121,8 +122,19 @@ def _mix(z: np.uint64) -> np.uint64:  # pragma: no cover
     return z ^ (z >> np.uint64(31))
 
 
+def civ_bound(cache_dir: Path | None) -> int:
+    """The disk bound of the scenario's CIV cache in ``cache_dir``
+    (``SCENARIO/features/civ``): ``WSL_GYM_CIV_CACHE_GB`` (8) at most, and no more than
+    what the scenario's seed caches leave of the bound on all its regenerable caches,
+    ``WSL_GYM_CACHE_GB`` (10; :mod:`wsl_gym.cache`), as they are when CIV opens it."""
+    own = _bound_bytes()
+    if cache_dir is None:
+        return own
+    return max(0, min(own, cache_budget() - seed_bytes(Path(cache_dir).parent)))
+
+
 def _bound_bytes() -> int:
-    """The disk bound of one scenario's CIV cache: ``WSL_GYM_CIV_CACHE_GB`` (default 8)."""
+    """CIV's own disk bound: ``WSL_GYM_CIV_CACHE_GB`` (default 8)."""
     value = os.environ.get("WSL_GYM_CIV_CACHE_GB", "8")
     try:
         gb = float(value)
