@@ -267,6 +267,44 @@ class EnvFigures(BaseCallback):
         return True
 
 
+class CIVCacheShare(BaseCallback):
+    """Every ``every`` env steps, the training envs' CIV trials since the last mark and the
+    share of them whose stitched image came from the cache, not the extractor (from each
+    env's cumulative ``civ_trials`` and ``civ_extractions`` in ``info``): ``marks``, for
+    the run record."""
+
+    def __init__(self, every: int = 10_000) -> None:
+        super().__init__()
+        self.every, self.marks = every, []
+        self._latest: dict[int, tuple[int, int]] = {}
+        self._marked = (0, 0)
+        self._next = None
+
+    def _on_step(self) -> bool:
+        for k, info in enumerate(self.locals["infos"]):
+            if "civ_trials" in info:
+                self._latest[k] = (info["civ_trials"], info["civ_extractions"])
+        if self._next is None:
+            self._next = (self.num_timesteps // self.every + 1) * self.every
+        if self.num_timesteps >= self._next:
+            self.mark()
+            self._next += self.every
+        return True
+
+    def _on_training_end(self) -> None:
+        self.mark()
+
+    def mark(self) -> None:
+        trials = sum(t for t, _ in self._latest.values())
+        extracted = sum(e for _, e in self._latest.values())
+        new_trials, new_extracted = trials - self._marked[0], extracted - self._marked[1]
+        if new_trials > 0:
+            self.marks.append({"timesteps": int(self.num_timesteps), "civ_trials": new_trials,
+                               "stitched_images_extracted": new_extracted,
+                               "share_from_cache": 1 - new_extracted / new_trials})
+        self._marked = (trials, extracted)
+
+
 TENSORBOARD_HINT = "pip install 'wsl-gym[tensorboard]'"
 
 
@@ -539,7 +577,8 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
     evaluation = Eval(eval_env, n_eval_episodes=config.eval_episodes, eval_freq=every,
                       log_path=str(folder), deterministic=acts_greedily(cls), verbose=0)
     saver = ResumableCheckpoints(folder, out.name, config.checkpoint_every, state, evaluation)
-    callbacks = [evaluation, saver]
+    civ_share = CIVCacheShare()
+    callbacks = [evaluation, saver, civ_share]
     if progress:
         callbacks.append(_ProgressBar(config.timesteps, done))
     if last:
@@ -602,6 +641,8 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
                                         evaluation.evaluations_results, strict=True)],
         "parts": state["parts"],
     }
+    if civ_share.marks:  # this part's, per 10,000 steps (a resumed part counts from 0)
+        record["civ_cache"] = civ_share.marks
     if imitation:
         record["imitation"] = imitation
     if tensorboard is not None:

@@ -415,3 +415,37 @@ def test_tensorboard_logs_sb3s_figures_and_the_envs_and_a_resume_goes_on_in_them
     assert "--tensorboard needs TensorBoard: pip install 'wsl-gym[tensorboard]'" in \
         capsys.readouterr().err
     assert not checkpoint_folder(tmp_path / "none").exists()
+
+
+def test_the_run_records_the_share_of_civ_trials_served_from_the_cache(root):
+    """The envs' cumulative CIV counts in ``info`` are their validators' own; an episode
+    replayed by a fresh env on the same disk cache extracts nothing; the callback turns
+    the counts of several envs into per-mark deltas and shares."""
+    def episode() -> dict:
+        env = gym.make(wsl_gym.ENV_IDS[0], scenario=root, window=5, budget=1,
+                       report_test=False)
+        env.reset(seed=3)
+        done, info = False, {}
+        for action in (2, 1, 2, 0, 2):
+            _, _, done, _, info = env.step(action)
+        assert done and info["civ_trials"] == env.unwrapped.civ.trials > 0
+        assert info["civ_extractions"] == env.unwrapped.civ.extractions
+        return info
+
+    first, again = episode(), episode()
+    assert again["civ_trials"] == first["civ_trials"] and again["civ_extractions"] == 0
+
+    from baselines.agents import CIVCacheShare
+    callback = CIVCacheShare(every=10)
+    for steps, infos in ((4, [{"civ_trials": 8, "civ_extractions": 8}, {}]),
+                         (10, [{"civ_trials": 20, "civ_extractions": 12},
+                               {"civ_trials": 10, "civ_extractions": 3}]),
+                         (16, [{"civ_trials": 30, "civ_extractions": 12}, {}])):
+        callback.num_timesteps, callback.locals = steps, {"infos": infos}
+        callback._on_step()
+    callback._on_training_end()
+    assert callback.marks == [
+        {"timesteps": 10, "civ_trials": 30, "stitched_images_extracted": 15,
+         "share_from_cache": 0.5},
+        {"timesteps": 16, "civ_trials": 10, "stitched_images_extracted": 0,
+         "share_from_cache": 1.0}]

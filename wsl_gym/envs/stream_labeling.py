@@ -263,9 +263,11 @@ class StreamLabelingEnv(gym.Env):
     ``pseudo_boxes`` (positives added), ``pseudo_boxes_correct`` (those with IoU > 0.5
     with a hidden object of their class: precision = correct / boxes) and
     ``pseudo_objects`` (the objects in the pseudo-labeled frames: recall = correct /
-    objects); at the end also ``map_test`` and ``test_errors`` (the kinds of the final
-    model's top test detections, :mod:`wsl_gym.metrics.errors`) unless ``report_test``
-    is off.
+    objects); ``civ_trials`` and ``civ_extractions``, the CIV trials this env has scored
+    and the stitched images it has extracted for them since it was made (the rest came
+    from the cache; both 0 without CIV); at the end also ``map_test`` and ``test_errors``
+    (the kinds of the final model's top test detections, :mod:`wsl_gym.metrics.errors`)
+    unless ``report_test`` is off.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -578,6 +580,8 @@ class StreamLabelingEnv(gym.Env):
             "pseudo_boxes": self._pseudo_boxes,
             "pseudo_boxes_correct": self._pseudo_boxes_correct,
             "pseudo_objects": self._pseudo_objects,
+            "civ_trials": civ.trials if (civ := self._made.get("civ")) else 0,
+            "civ_extractions": civ.extractions if civ else 0,
         }
 
     # --- views ------------------------------------------------------------------------

@@ -252,7 +252,9 @@ class CrossImageValidator:
     ``extractor`` is the :class:`~wsl_gym.features.extractor.FeatureExtractor` whose cached
     features the detector was trained on; the stitched images' kernel rows are computed on
     its ``device``. ``validate(detector, frame_index, frame,
-    detections)`` returns a :class:`CIVResult`.
+    detections)`` returns a :class:`CIVResult`. ``trials`` and ``extractions`` count the
+    trials scored and the stitched images extracted for them so far (the others came from
+    the caches).
     """
 
     def __init__(self, extractor, labeled: Sequence[Frame], config: CIVConfig | None = None,
@@ -274,6 +276,7 @@ class CrossImageValidator:
         self._targets_of: dict[int, list[Frame]] = {}
         self.memory_bytes = MEMORY_BYTES
         self._rows = _RowsStore(self.memory_bytes)
+        self.trials = 0
         self.extractions = 0
 
     def _targets(self, c: int) -> list[Frame]:
@@ -562,6 +565,7 @@ class CrossImageValidator:
         """CIV of ``frame`` (index ``frame_index`` of its split) and its ``detections``."""
         cfg = self.config
         checked, trials = self.plan(frame_index, frame, detections)
+        self.trials += len(trials)
         tops: list[tuple[int, float]] = []
         ok = np.zeros(0, dtype=bool)
         if self.rows_on_disk and trials:
