@@ -268,22 +268,18 @@ class EnvFigures(BaseCallback):
 
 
 class CIVCacheShare(BaseCallback):
-    """Every ``every`` env steps, the training envs' CIV trials since the last mark and the
-    share of them whose stitched image came from the cache, not the extractor (from each
-    env's cumulative ``civ_trials`` and ``civ_extractions`` in ``info``): ``marks``, for
-    the run record."""
+    """Every ``every`` env steps (and at the end), the training envs' CIV trials since the
+    last mark and the share of them whose stitched image came from the cache, not the
+    extractor (each env's :attr:`~wsl_gym.envs.StreamLabelingEnv.civ_counts`): ``marks``,
+    for the run record."""
 
     def __init__(self, every: int = 10_000) -> None:
         super().__init__()
         self.every, self.marks = every, []
-        self._latest: dict[int, tuple[int, int]] = {}
         self._marked = (0, 0)
-        self._next = None
+        self._next: int | None = None
 
     def _on_step(self) -> bool:
-        for k, info in enumerate(self.locals["infos"]):
-            if "civ_trials" in info:
-                self._latest[k] = (info["civ_trials"], info["civ_extractions"])
         if self._next is None:
             self._next = (self.num_timesteps // self.every + 1) * self.every
         if self.num_timesteps >= self._next:
@@ -295,8 +291,8 @@ class CIVCacheShare(BaseCallback):
         self.mark()
 
     def mark(self) -> None:
-        trials = sum(t for t, _ in self._latest.values())
-        extracted = sum(e for _, e in self._latest.values())
+        counts = self.training_env.get_attr("civ_counts")
+        trials, extracted = sum(t for t, _ in counts), sum(e for _, e in counts)
         new_trials, new_extracted = trials - self._marked[0], extracted - self._marked[1]
         if new_trials > 0:
             self.marks.append({"timesteps": int(self.num_timesteps), "civ_trials": new_trials,

@@ -418,30 +418,42 @@ def test_tensorboard_logs_sb3s_figures_and_the_envs_and_a_resume_goes_on_in_them
 
 
 def test_the_run_records_the_share_of_civ_trials_served_from_the_cache(root):
-    """The envs' cumulative CIV counts in ``info`` are their validators' own; an episode
-    replayed by a fresh env on the same disk cache extracts nothing; the callback turns
-    the counts of several envs into per-mark deltas and shares."""
-    def episode() -> dict:
+    """An env's CIV counts are its validator's own; an episode replayed by a fresh env on
+    the same disk cache extracts nothing; the callback turns several envs' counts into
+    per-mark deltas and shares."""
+    def episode() -> tuple[int, int]:
         env = gym.make(wsl_gym.ENV_IDS[0], scenario=root, window=5, budget=1,
                        report_test=False)
         env.reset(seed=3)
-        done, info = False, {}
         for action in (2, 1, 2, 0, 2):
-            _, _, done, _, info = env.step(action)
-        assert done and info["civ_trials"] == env.unwrapped.civ.trials > 0
-        assert info["civ_extractions"] == env.unwrapped.civ.extractions
-        return info
+            env.step(action)
+        civ = env.unwrapped.civ
+        assert env.unwrapped.civ_counts == (civ.trials, civ.extractions) and civ.trials > 0
+        return env.unwrapped.civ_counts
 
     first, again = episode(), episode()
-    assert again["civ_trials"] == first["civ_trials"] and again["civ_extractions"] == 0
+    assert again == (first[0], 0)
 
     from baselines.agents import CIVCacheShare
+
+    class Envs:  # the get_attr of SB3's vector envs
+        counts = [(0, 0), (0, 0)]
+
+        def get_attr(self, name):
+            assert name == "civ_counts"
+            return list(self.counts)
+
+    class Model:  # what a callback reads of its model
+        num_timesteps = 0
+
+        def get_env(self):
+            return Envs()
+
     callback = CIVCacheShare(every=10)
-    for steps, infos in ((4, [{"civ_trials": 8, "civ_extractions": 8}, {}]),
-                         (10, [{"civ_trials": 20, "civ_extractions": 12},
-                               {"civ_trials": 10, "civ_extractions": 3}]),
-                         (16, [{"civ_trials": 30, "civ_extractions": 12}, {}])):
-        callback.num_timesteps, callback.locals = steps, {"infos": infos}
+    callback.model = Model()
+    for steps, counts in ((4, [(8, 8), (0, 0)]), (10, [(20, 12), (10, 3)]),
+                          (16, [(30, 12), (10, 3)])):
+        callback.num_timesteps, Envs.counts = steps, counts
         callback._on_step()
     callback._on_training_end()
     assert callback.marks == [

@@ -263,11 +263,10 @@ class StreamLabelingEnv(gym.Env):
     ``pseudo_boxes`` (positives added), ``pseudo_boxes_correct`` (those with IoU > 0.5
     with a hidden object of their class: precision = correct / boxes) and
     ``pseudo_objects`` (the objects in the pseudo-labeled frames: recall = correct /
-    objects); ``civ_trials`` and ``civ_extractions``, the CIV trials this env has scored
-    and the stitched images it has extracted for them since it was made (the rest came
-    from the cache; both 0 without CIV); at the end also ``map_test`` and ``test_errors``
-    (the kinds of the final model's top test detections, :mod:`wsl_gym.metrics.errors`)
-    unless ``report_test`` is off.
+    objects); at the end also ``map_test`` and ``test_errors`` (the kinds of the final
+    model's top test detections, :mod:`wsl_gym.metrics.errors`) unless ``report_test``
+    is off. (How much of CIV's work the caches served is :attr:`civ_counts`: not in
+    ``info``, which depends on the seed and actions only.)
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -444,6 +443,14 @@ class StreamLabelingEnv(gym.Env):
         ``config.budget``)."""
         return self._episode.budget
 
+    @property
+    def civ_counts(self) -> tuple[int, int]:
+        """``(trials, extractions)``: the CIV trials this env has scored since it was made
+        and the stitched images it extracted for them (the others came from the caches);
+        ``(0, 0)`` before CIV's first use."""
+        civ = self._made.get("civ")
+        return (civ.trials, civ.extractions) if civ else (0, 0)
+
     def action_masks(self) -> np.ndarray:
         """Valid actions now, ``(3,)`` bool: query is hidden once the budget is spent,
         pseudo-label when ``allow_pseudo_label`` is off."""
@@ -580,8 +587,6 @@ class StreamLabelingEnv(gym.Env):
             "pseudo_boxes": self._pseudo_boxes,
             "pseudo_boxes_correct": self._pseudo_boxes_correct,
             "pseudo_objects": self._pseudo_objects,
-            "civ_trials": civ.trials if (civ := self._made.get("civ")) else 0,
-            "civ_extractions": civ.extractions if civ else 0,
         }
 
     # --- views ------------------------------------------------------------------------
