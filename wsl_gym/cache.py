@@ -99,19 +99,9 @@ def gigabytes(variable: str, default: str) -> int:
 
 def seed_bytes(features: Path) -> int:
     """Bytes of the seed caches (detectors and their kernel rows) in the scenario folder
-    ``features/`` (0 when there is none)."""
-    total = 0
-    try:
-        entries = list(os.scandir(features))
-    except FileNotFoundError:
-        return 0
-    for entry in entries:
-        if _SEED_FILE.match(entry.name) and _is_data(entry.name):
-            try:
-                total += entry.stat().st_size
-            except FileNotFoundError:
-                pass
-    return total
+    ``features/`` (0 when there is none); unlike :func:`scan_features`, CIV's files are
+    not looked at."""
+    return sum(entry.size for entry in _seed_entries(features)) if features.is_dir() else 0
 
 
 def format_size(size: float) -> str:
@@ -162,14 +152,20 @@ def scan_features(features: Path) -> list[CacheEntry]:
     if not features.is_dir():
         return []
     scenario = features.parent
+    kept = [path for path in features.iterdir() if not _SEED_FILE.match(path.name)
+            and path.name != CIV_DIR and (path.is_dir() or _is_data(path.name))]
+    entries = _seed_entries(features) + _civ_entries(scenario, features / CIV_DIR)
+    if kept:
+        entries.append(CacheEntry(scenario, "features", "features", kept, [], *_stats(kept)))
+    return entries
+
+
+def _seed_entries(features: Path) -> list[CacheEntry]:
+    """The seed caches of the scenario folder ``features/``, one entry per seed."""
     seeds: dict[str, list[Path]] = {}
-    kept: list[Path] = []
     for path in features.iterdir():
-        match = _SEED_FILE.match(path.name)
-        if match:
+        if match := _SEED_FILE.match(path.name):
             seeds.setdefault(match.group(1), []).append(path)
-        elif path.name != CIV_DIR and (path.is_dir() or _is_data(path.name)):
-            kept.append(path)
     entries = []
     for key, paths in seeds.items():
         data = [p for p in paths if _is_data(p.name)]
@@ -179,10 +175,8 @@ def scan_features(features: Path) -> list[CacheEntry]:
             data.sort(key=lambda p: (p.suffix != ".pkl", not p.name.endswith(".kernel.npy")))
             locks = sorted({p for p in paths if p.suffix == ".lock"}
                            | {features / f"seed-detector-{key}.inuse"})
-            entries.append(CacheEntry(scenario, "seed", key, data, locks, *_stats(data)))
-    entries += _civ_entries(scenario, features / CIV_DIR)
-    if kept:
-        entries.append(CacheEntry(scenario, "features", "features", kept, [], *_stats(kept)))
+            entries.append(CacheEntry(features.parent, "seed", key, data, locks,
+                                      *_stats(data)))
     return entries
 
 

@@ -45,11 +45,12 @@ import numba
 import numpy as np
 
 from wsl_gym._io import InUse, file_lock
-from wsl_gym.cache import cache_budget, seed_bytes
+from wsl_gym.cache import cache_budget, gigabytes, seed_bytes
 
 __all__ = ["ROWS_KINDS", "RowsStore", "quantise_rows", "quantised_scores"]
 
 ROWS_KINDS = ("float32", "int16")
+CIV_CACHE_BUDGET = "WSL_GYM_CIV_CACHE_GB"
 MAGIC = b"wsl-gym CIV rows store v2\n"
 OLD_MAGICS = (b"wsl-gym CIV rows store v1\n",)  # other checksums
 FILE_HEADER = 4096
@@ -134,16 +135,12 @@ def civ_bound(cache_dir: Path | None) -> int:
 
 
 def _bound_bytes() -> int:
-    """CIV's own disk bound: ``WSL_GYM_CIV_CACHE_GB`` (default 8)."""
-    value = os.environ.get("WSL_GYM_CIV_CACHE_GB", "8")
-    try:
-        gb = float(value)
-    except ValueError:
-        raise ValueError(f"WSL_GYM_CIV_CACHE_GB must be a number of GB (found {value!r})"
-                         ) from None
-    if not gb > 0:
-        raise ValueError(f"WSL_GYM_CIV_CACHE_GB must be > 0 (found {value!r})")
-    return int(gb * 1e9)
+    """CIV's own disk bound: ``WSL_GYM_CIV_CACHE_GB`` (default 8), more than 0."""
+    bound = gigabytes(CIV_CACHE_BUDGET, "8")
+    if bound == 0:
+        raise ValueError(f"{CIV_CACHE_BUDGET} must be > 0 (found "
+                         f"{os.environ[CIV_CACHE_BUDGET]!r})")
+    return bound
 
 
 class RowsStore:
