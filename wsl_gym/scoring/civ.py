@@ -39,6 +39,7 @@ import os
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -560,6 +561,17 @@ class CrossImageValidator:
             out[above] = paired_box_iou(refined, pasted) > cfg.iou
         return out
 
+    def _judge(self, detector: OnlineDetector, trials: list[Trial],
+               arrays: list[dict[str, np.ndarray]], top
+               ) -> tuple[list[tuple[int, float]], np.ndarray]:
+        """Each trial's top RoI (``top(arrays, label)``: index and score, over torch's
+        threads) from its image's ``arrays`` (``boxes``, ``rows``, ``refine``), and
+        whether it succeeds (:meth:`successes`)."""
+        tops = _each(lambda pair: top(pair[1], pair[0].label),
+                     zip(trials, arrays, strict=True))
+        return tops, self.successes(detector, trials, tops, [a["boxes"] for a in arrays],
+                                    [a["refine"] for a in arrays])
+
     def validate(self, detector: OnlineDetector, frame_index: int, frame: Frame,
                  detections: Detections) -> CIVResult:
         """CIV of ``frame`` (index ``frame_index`` of its split) and its ``detections``."""
@@ -572,10 +584,8 @@ class CrossImageValidator:
             for _ in range(3):  # again if another process overwrote a slot being scored
                 rows = self._stored_rows(detector, frame, trials)
                 arrays = [rows[t.key][0] for t in trials]
-                tops = _each(lambda k, a=arrays: self._stored_top(
-                    detector, a[k], trials[k].label), range(len(trials)))
-                ok = self.successes(detector, trials, tops, [a["boxes"] for a in arrays],
-                                    [a["refine"] for a in arrays])
+                tops, ok = self._judge(detector, trials, arrays, partial(
+                    self._stored_top, detector))
                 if all(tok is None or self._store_.valid(tok) for _, tok in rows.values()):
                     break
             else:
@@ -583,11 +593,10 @@ class CrossImageValidator:
                                    "while scored, three times")
         elif trials:
             rows = self._scoring_rows(detector, frame, trials)
-            arrays = [rows[t.key] for t in trials]
-            tops = _each(lambda k, a=arrays: detector.kernel_top(a[k][1], trials[k].label),
-                         range(len(trials)))
-            ok = self.successes(detector, trials, tops, [a[0] for a in arrays],
-                                [a[2] for a in arrays])
+            arrays = [dict(zip(("boxes", "rows", "refine"), rows[t.key], strict=True))
+                      for t in trials]
+            tops, ok = self._judge(detector, trials, arrays,
+                                   lambda a, label: detector.kernel_top(a["rows"], label))
         scores: list[list[float]] = [[] for _ in checked]
         for t, success, (_, score) in zip(trials, ok, tops, strict=True):
             if success:
