@@ -133,6 +133,20 @@ def test_clip_matches_loop(cases):
         assert clip_boxes(boxes, width=21, height=11).tolist() == expected
 
 
+def test_clip_with_one_size_per_box_clips_each_box_as_alone(cases):
+    for boxes in cases:
+        n = len(boxes)
+        widths, heights = 5 + np.arange(n) * 3, 4 + np.arange(n) % 7
+        clipped = clip_boxes(boxes, widths, heights)
+        for j in range(n):
+            np.testing.assert_array_equal(clipped[j], clip_boxes(
+                boxes[j:j + 1], int(widths[j]), int(heights[j]))[0])
+    with pytest.raises(ValueError, match=r"width: expected one value or shape \(2,\)"):
+        clip_boxes(np.zeros((2, 4)), [10, 10, 10], 5)
+    with pytest.raises(ValueError, match="width and height must be >= 1"):
+        clip_boxes(np.zeros((2, 4)), [10, 0], 5)
+
+
 def test_valid():
     boxes = [[0, 0, 0, 0], [0, 0, 5, 2], [3, 0, 2, 1], [0, 3, 1, 2], [0, 0, np.nan, 1]]
     assert box_xyxy_valid(boxes).tolist() == [True, True, False, False, False]

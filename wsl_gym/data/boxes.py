@@ -196,13 +196,18 @@ def _greedy_batched_nms(b: np.ndarray, lab: np.ndarray, order: np.ndarray,
     return kept
 
 
-def clip_boxes(boxes: ArrayLike, width: int, height: int) -> np.ndarray:
-    """(N, 4) xyxy -> (N, 4) float64 copy clipped to [0, width - 1] x [0, height - 1]."""
-    if width < 1 or height < 1:
+def clip_boxes(boxes: ArrayLike, width: ArrayLike, height: ArrayLike) -> np.ndarray:
+    """(N, 4) xyxy -> (N, 4) float64 copy clipped to [0, width - 1] x [0, height - 1];
+    ``width`` and ``height`` are one image's, or ``(N,)`` arrays, one per box."""
+    w, h = np.asarray(width, dtype=np.float64), np.asarray(height, dtype=np.float64)
+    if (w.size and w.min() < 1) or (h.size and h.min() < 1):
         raise ValueError(f"width and height must be >= 1 (found {width} and {height})")
     b = as_boxes(boxes)
-    upper = np.array([width - 1, height - 1, width - 1, height - 1], dtype=np.float64)
-    return np.clip(b, 0, upper)
+    for name, v in (("width", w), ("height", h)):
+        if v.ndim and v.shape != (len(b),):
+            raise ValueError(f"{name}: expected one value or shape ({len(b)},), found "
+                             f"{v.shape}")
+    return np.clip(b, 0, np.stack([w - 1, h - 1, w - 1, h - 1], axis=-1))
 
 
 _MAX_LOG_SCALE = float(np.log(1000.0 / 16))

@@ -440,16 +440,9 @@ class OnlineDetector:
         their raw features. ``label``, ``width`` and ``height`` are one value for every box
         or ``(n,)`` arrays, one per box (each box is moved as it would be alone)."""
         self._check_fitted()
-        n = len(boxes)
         refined = self.refiner_.predict(refine_features, boxes,
-                                        np.broadcast_to(np.asarray(label), (n,)))
-        if np.ndim(width) == 0 and np.ndim(height) == 0:
-            return clip_boxes(refined, int(width), int(height))
-        w = np.broadcast_to(np.asarray(width, dtype=np.float64), (n,))
-        h = np.broadcast_to(np.asarray(height, dtype=np.float64), (n,))
-        if n and min(w.min(), h.min()) < 1:
-            raise ValueError("width and height must be >= 1")
-        return np.clip(refined, 0, np.stack([w - 1, h - 1, w - 1, h - 1], axis=1))
+                                        np.broadcast_to(np.asarray(label), (len(boxes),)))
+        return clip_boxes(refined, width, height)
 
     def _check_bank(self, bank: FrameBank) -> None:
         self._check_fitted()
