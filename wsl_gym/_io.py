@@ -55,17 +55,16 @@ def _temp_beside(path: Path) -> tuple[int, str]:
         return tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` so that readers see the old file or the new one, never
-    half; a full disk raises :class:`CacheFullError`."""
-    path = Path(path)
+@contextmanager
+def _written_beside(path: Path, needed: int) -> Iterator[tuple[int, str]]:
+    """A new temp file beside ``path`` (its descriptor and name) for the ``with`` block to
+    fill: renamed to ``path``, with the usual mode, when the block ends without an error,
+    else deleted; a full disk raises :class:`CacheFullError` (``needed`` bytes)."""
     tmp = None
     try:
         fd, tmp = _temp_beside(path)
         try:
-            view = memoryview(data)
-            while view:
-                view = view[os.write(fd, view):]
+            yield fd, tmp
         finally:
             os.close(fd)
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files; use the usual mode
@@ -74,8 +73,18 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
         if tmp is not None:
             Path(tmp).unlink(missing_ok=True)
         if is_full_disk(error) and not isinstance(error, CacheFullError):
-            raise CacheFullError(path, len(data), error) from error
+            raise CacheFullError(path, needed, error) from error
         raise
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` so that readers see the old file or the new one, never
+    half; a full disk raises :class:`CacheFullError`."""
+    path = Path(path)
+    with _written_beside(path, len(data)) as (fd, _):
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
     return path
 
 
@@ -99,23 +108,12 @@ def atomic_npy(path: str | Path, shape: tuple[int, ...], dtype=np.float32) -> It
     are allocated before it is yielded: a full disk raises :class:`CacheFullError` here,
     not a ``SIGBUS`` at a write into the map."""
     path = Path(path)
-    tmp, needed = None, int(np.prod(shape)) * np.dtype(dtype).itemsize
-    try:
-        fd, tmp = _temp_beside(path)
-        os.close(fd)
+    with _written_beside(path, int(np.prod(shape)) * np.dtype(dtype).itemsize) as (_, tmp):
         array = np.lib.format.open_memmap(tmp, mode="w+", dtype=dtype, shape=shape)
         _allocate(tmp)
         yield array
         array.flush()
         del array
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    except BaseException as error:
-        if tmp is not None:
-            Path(tmp).unlink(missing_ok=True)
-        if is_full_disk(error) and not isinstance(error, CacheFullError):
-            raise CacheFullError(path, needed, error) from error
-        raise
 
 
 def _allocate(path: str) -> None:
