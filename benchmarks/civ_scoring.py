@@ -2,7 +2,9 @@
 ``OnlineDetector.kernel_top``, checked against every RoI scored in float64) against the
 whitened rows the banks hold, ``Phi beta`` (the reference), and the rows store's quantised
 whitened rows (``CIVConfig(rows="int16")``: int16 rows with a scale per row, float16
-refinement features) against the exact path, on the same stitched images.
+refinement features) against the exact path, on the same stitched images; and
+``CIVConfig(proposals=N)`` (only each image's first N RoIs by objectness), alone and with
+int16 rows, against the exact path.
 
 For two models (the seed, and the seed after ``--queries`` stream frames' ground truth, so
 that more detections are confident), CIV plans its trials on ``--frames`` stream frames
@@ -13,6 +15,7 @@ largest score difference, and the time per stitched image of each way's rows (on
 the same images, measured in the same run).
 
     python benchmarks/civ_scoring.py [--scenario large-shift] [--frames 300] [--queries 30]
+        [--proposals 50 100 150]
 """
 
 from __future__ import annotations
@@ -48,6 +51,8 @@ def main() -> None:
     parser.add_argument("--scenario", default="large-shift")
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--queries", type=int, default=30)
+    parser.add_argument("--proposals", type=int, nargs="*", default=[50, 100, 150],
+                        help="the CIVConfig(proposals=N) settings to compare")
     args = parser.parse_args()
     torch.set_num_threads(1)  # as in a benchmark worker
     root = resolve_scenario(args.scenario)
@@ -66,6 +71,8 @@ def main() -> None:
     max_diff, seconds, images = 0.0, {"K alpha": 0.0, "Phi beta": 0.0}, 0
     q_same = {"trials": 0, "frames": 0, "max diff": 0.0}
     top_same = {"trials": 0, "max diff": 0.0, "rescored": 0, "rows": 0}
+    first = {(n, kind): {"trials": 0, "frames": 0} for n in args.proposals
+             for kind in ("float32", "int16")}
     for name, det in (("seed", assets.seed), (f"after {args.queries} queries", later)):
         for i in range(args.frames):
             checked, trials = civ.plan(i, assets.scenario.stream[i], det.predict(stream, i))
@@ -110,6 +117,17 @@ def main() -> None:
             passed_ref = [ok_ref[m].sum() >= config.min_successes for m in per_detection]
             passed_q = [ok_q[m].sum() >= config.min_successes for m in per_detection]
             q_same["frames"] += all(passed) == all(passed_q)
+            for n in args.proposals:  # the first n RoIs: what CIVConfig(proposals=n) stores
+                for kind, rows_n, score in (
+                        ("float32", {k: (b[:n], K[:n], R[:n]) for k, (b, K, R) in ours.items()},
+                         det.kernel_top),
+                        ("int16", {k: (b[:n], (Q[:n], sc[:n]), R[:n])
+                                   for k, (b, (Q, sc), R) in quantised.items()},
+                         lambda Q, c, d=det: quantised_scores(*Q, d._beta32[:, c]))):
+                    ok_n, _ = verdicts(civ, det, trials, rows_n, score)
+                    first[n, kind]["trials"] += int((ok == ok_n).sum())
+                    first[n, kind]["frames"] += all(passed) == all(
+                        ok_n[m].sum() >= config.min_successes for m in per_detection)
             totals["trials"] += len(trials)
             totals["same trials"] += int((ok == ok_ref).sum())
             totals["detections"] += len(passed)
@@ -131,6 +149,11 @@ def main() -> None:
           f"({q_same['trials']} of {totals['trials']}), frame verdicts "
           f"{100 * q_same['frames'] / n_f:.2f}% ({q_same['frames']} of {totals['frames']}); "
           f"largest |top score difference| {q_same['max diff']:.2e}")
+    for (n, kind), same in first.items():
+        print(f"proposals {n} (CIVConfig(proposals={n}, rows={kind!r})) against the exact "
+              f"path: identical trial verdicts {100 * same['trials'] / n_t:.2f}% "
+              f"({same['trials']} of {totals['trials']}), frame verdicts "
+              f"{100 * same['frames'] / n_f:.2f}% ({same['frames']} of {totals['frames']})")
     ms = {k: 1000 * v / images for k, v in seconds.items()}
     print(f"rows of one stitched image (1 thread, {images} images): K alpha "
           f"{ms['K alpha']:.1f} ms, Phi beta (reference) {ms['Phi beta']:.1f} ms; "

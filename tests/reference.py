@@ -71,11 +71,12 @@ def civ_reference(validator, detector, frame_index: int, frame, detections):
                                      source[y1:y2 + 1, x1:x2 + 1], rng, cfg.min_size,
                                      cfg.max_size)
             (r,) = validator.extractor.extract([stitched])
-            feats = r.roi_features.astype(np.float16)
+            n = cfg.proposals  # None: every RoI
+            feats, roi_boxes = r.roi_features[:n].astype(np.float16), r.boxes[:n]
             s = detector.score_rows(detector.basis_.phi(feats))[:, c]
             top = int(np.argmax(s))
             refined = detector.refine(detector.basis_.refine_features(feats[top:top + 1]),
-                                      r.boxes[top:top + 1], c, target.width, target.height)
+                                      roi_boxes[top:top + 1], c, target.width, target.height)
             if s[top] > cfg.threshold and box_iou(refined, pasted[None])[0, 0] > cfg.iou:
                 scores.append(float(s[top]))
         successes.append(len(scores))

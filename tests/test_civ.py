@@ -8,6 +8,7 @@ import pickle
 import shutil
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -220,6 +221,39 @@ def test_batched_trials_match_the_one_at_a_time_reference(setting, tmp_path):
         np.testing.assert_allclose(result.consistency, consistency, atol=1e-4)
         checked += len(successes)
     assert checked >= 15
+
+
+@pytest.mark.parametrize("rows_on_disk", [False, True])
+def test_the_first_proposals_setting_scores_only_those_rois_in_files_of_its_own(
+        setting, tmp_path, rows_on_disk):
+    """``CIVConfig(proposals=N)``: the straightforward path over each stitched image's first
+    N RoIs (by objectness), cached apart from the exact path's files and rows."""
+    scenario, feats, det, extractor = setting
+    stream = det.bank(feats["stream"], scenario.stream)
+    config = CIVConfig(threshold=-0.2, max_detections=2, trials=3, min_successes=2,
+                       proposals=20)
+    civ = CrossImageValidator(extractor, scenario.labeled, config, tmp_path, rows_on_disk)
+    exact = CrossImageValidator(extractor, scenario.labeled,
+                                replace(config, proposals=None), tmp_path)
+    for i in (0, 4):
+        d, frame = det.predict(stream, i), scenario.stream[i]
+        result = civ.validate(det, i, frame, d)
+        successes, consistency = civ_reference(civ, det, i, frame, d)
+        np.testing.assert_array_equal(result.successes, successes)
+        np.testing.assert_allclose(result.consistency, consistency, atol=1e-4)
+        _, trials = civ.plan(i, frame, d)
+        _, exact_trials = exact.plan(i, frame, d)
+        assert {t.key for t in trials}.isdisjoint(t.key for t in exact_trials)
+        for t in trials:
+            boxes, roi_features = civ._load(t.key)
+            assert len(boxes) == len(roi_features) == 20
+    assert civ.extractions > 0
+    if rows_on_disk:
+        store = civ.store(det)
+        assert store.path.name.endswith("-float32-p20") and len(store) == civ.extractions
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="proposals"):
+            CIVConfig(proposals=bad)
 
 
 def test_only_confident_detections_are_checked(setting):

@@ -219,8 +219,12 @@ def _env_settings(args: argparse.Namespace) -> dict:
 
 
 def _civ_rows_setting(args: argparse.Namespace) -> dict:
-    """``--civ-rows-on-disk`` as an env setting; absent when off, so records stay as before."""
-    return {"civ_rows_on_disk": True} if args.civ_rows_on_disk else {}
+    """``--civ-rows-on-disk``, ``--civ-rows`` and ``--civ-proposals`` as env settings; each
+    absent when not given, so records stay as before."""
+    civ = {**({} if args.civ_rows is None else {"rows": args.civ_rows}),
+           **({} if args.civ_proposals is None else {"proposals": args.civ_proposals})}
+    return {**({"civ_rows_on_disk": True} if args.civ_rows_on_disk else {}),
+            **({"civ": civ} if civ else {})}
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -356,6 +360,14 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    """An argparse type: an int >= 1."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1 (found {value})")
+    return value
+
+
 def _budgets(text: str, option: str = "--budgets") -> list[int]:
     try:
         budgets = [int(b) for b in text.split(",") if b.strip()]
@@ -377,6 +389,13 @@ def _add_civ_rows_argument(p: argparse.ArgumentParser) -> None:
                    help="keep CIV's stitched images' kernel rows on disk (same results; later "
                    "episodes of a detector seed read them instead of computing them; ~1.5 MB "
                    "an image)")
+    p.add_argument("--civ-rows", default=None, choices=["float32", "int16"],
+                   help="how CIV stores its kernel rows: float32 (exact, the default) or "
+                   "int16 (an approximation: half the bytes; docs/civ.md)")
+    p.add_argument("--civ-proposals", type=_positive_int, default=None, metavar="N",
+                   help="CIV scores the first N RoIs of a stitched image by objectness (an "
+                   "approximation: N/300 of the bytes, so a bounded cache holds 300/N times "
+                   "the images; default: all, exact; docs/civ.md)")
 
 
 def _add_engine_arguments(p: argparse.ArgumentParser) -> None:

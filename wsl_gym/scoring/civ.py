@@ -88,10 +88,23 @@ class CIVConfig:
     verdict the exact path's on ``large-shift``'s first 300 stream frames,
     ``benchmarks/civ_scoring.py``; not the default, which stays exact)."""
 
+    proposals: int | None = None
+    """How many of a stitched image's RoIs are scored: ``None``, all of them (the
+    extractor's 300, the exact path and the default); ``N``, an approximation: the first
+    ``N`` by objectness (the RPN's order), so that an image's stored rows, refinement
+    features and RoI file take ``N / 300`` of the bytes and a cache under one bound holds
+    ``300 / N`` times the images. At ``N = 100`` the top RoI of a trial is among them in
+    99.8% of trials on ``large-shift`` (``benchmarks/civ_scoring.py``)."""
+
     def __post_init__(self) -> None:
         if self.rows not in ROWS_KINDS:
             raise ValueError(f"CIVConfig.rows must be one of {ROWS_KINDS} (found "
                              f"{self.rows!r})")
+        if self.proposals is not None and (
+                isinstance(self.proposals, bool) or not isinstance(self.proposals, int)
+                or self.proposals < 1):
+            raise ValueError(f"CIVConfig.proposals must be None (all RoIs) or an int >= 1 "
+                             f"(found {self.proposals!r})")
 
 
 @dataclass(frozen=True)
@@ -299,9 +312,11 @@ class CrossImageValidator:
         x2, y2 = min(x2, frame.width - 1), min(y2, frame.height - 1)
         pasted = paste_box((target.height, target.width), (y2 - y1 + 1, x2 - x1 + 1), rng,
                            self.config.min_size, self.config.max_size)
-        key = hashlib.sha256(repr((str(frame.image_path), (x1, y1, x2, y2),
-                                   str(target.image_path), pasted.tolist())).encode()
-                             ).hexdigest()[:32]
+        image = (str(frame.image_path), (x1, y1, x2, y2), str(target.image_path),
+                 pasted.tolist())
+        if self.config.proposals is not None:  # its own files: fewer RoIs than the exact path's
+            image += (self.config.proposals,)
+        key = hashlib.sha256(repr(image).encode()).hexdigest()[:32]
         return Trial(detection, c, target, (x1, y1, x2, y2), pasted, key)
 
     def _stitch(self, frame: Frame, trial: Trial) -> np.ndarray:
@@ -348,12 +363,13 @@ class CrossImageValidator:
         """The disk store of kernel rows of ``detector``'s basis (``rows_on_disk``)."""
         basis = detector.basis_
         if self._store_basis is not basis:
-            kind = self.config.rows
-            path = self.cache_dir / f"rows-{basis.fingerprint}-{kind}"
+            kind, n = self.config.rows, self.config.proposals
+            path = self.cache_dir / (f"rows-{basis.fingerprint}-{kind}"
+                                     + ("" if n is None else f"-p{n}"))
             others = sum(p.stat().st_size for p in self.cache_dir.glob("rows-*/slots")
                          if p.parent != path)
             capacity = int(self.bound * ROWS_SHARE) - others
-            self._store_ = RowsStore(path, kind, self.extractor.num_proposals,
+            self._store_ = RowsStore(path, kind, n or self.extractor.num_proposals,
                                      basis.n_centers, basis.refine_dims(basis.centers.shape[1]),
                                      capacity)
             self._store_basis = basis
@@ -405,7 +421,8 @@ class CrossImageValidator:
             return {}
         results = self.extractor.extract([self._stitch(frame, t) for t in trials])
         self.extractions += len(trials)
-        return {t.key: self._save(t.key, r.boxes, r.roi_features.astype(np.float16))
+        n = self.config.proposals  # None: all of them
+        return {t.key: self._save(t.key, r.boxes[:n], r.roi_features[:n].astype(np.float16))
                 for t, r in zip(trials, results, strict=True)}
 
     def _extract_shared(self, frame: Frame, trials: list[Trial]
