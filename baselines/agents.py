@@ -271,11 +271,12 @@ class CIVCacheShare(BaseCallback):
     """Every ``every`` env steps (and at the end), the training envs' CIV trials since the
     last mark and the share of them whose stitched image came from the cache, not the
     extractor (each env's :attr:`~wsl_gym.envs.StreamLabelingEnv.civ_counts`): ``marks``,
-    for the run record."""
+    for the run record (``marks`` given: appended to it, e.g. the checkpoints' state, so
+    that an interrupted or resumed run keeps the earlier parts' marks)."""
 
-    def __init__(self, every: int = 10_000) -> None:
+    def __init__(self, every: int = 10_000, marks: list | None = None) -> None:
         super().__init__()
-        self.every, self.marks = every, []
+        self.every, self.marks = every, [] if marks is None else marks
         self._marked = (0, 0)
         self._next: int | None = None
 
@@ -573,7 +574,7 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
     evaluation = Eval(eval_env, n_eval_episodes=config.eval_episodes, eval_freq=every,
                       log_path=str(folder), deterministic=acts_greedily(cls), verbose=0)
     saver = ResumableCheckpoints(folder, out.name, config.checkpoint_every, state, evaluation)
-    civ_share = CIVCacheShare()
+    civ_share = CIVCacheShare(marks=state.setdefault("civ_cache", []))
     callbacks = [evaluation, saver, civ_share]
     if progress:
         callbacks.append(_ProgressBar(config.timesteps, done))
@@ -637,7 +638,7 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
                                         evaluation.evaluations_results, strict=True)],
         "parts": state["parts"],
     }
-    if civ_share.marks:  # this part's, per 10,000 steps (a resumed part counts from 0)
+    if civ_share.marks:  # per 10,000 steps, every part's (in the checkpoints' state)
         record["civ_cache"] = civ_share.marks
     if imitation:
         record["imitation"] = imitation

@@ -8,15 +8,18 @@ random policy's actions do not read CIV (its action mask does not depend on it),
 episodes, their retrains and the detections CIV is asked about are those of the real run.
 What it prints bounds any cache of stitched images: each one costs an extraction the first
 time (``benchmarks/extraction_speed.py``) and its kernel rows (300 x M float32) after.
+``--capacities`` replays the trials through least-recently-used caches holding that many
+images (what CIV's disk bound does) and prints the share of trials each one serves.
 
     python benchmarks/civ_demand.py [--scenario large-shift] [--episodes 6] [--budget 20]
-        [--window 300] [--stream-range 0 1000]
+        [--window 300] [--stream-range 0 1000] [--capacities 3300 10000 20000]
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from collections import OrderedDict
 
 import gymnasium as gym
 import numpy as np
@@ -37,14 +40,34 @@ def main() -> None:
                         metavar=("START", "STOP"),
                         help="the stream frames episodes come from (training: 0 1000)")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--capacities", type=int, nargs="*", default=[],
+                        help="stitched images held by the LRU caches to replay the trials in")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     planned: list[set[str]] = []
     calls = [0]
+    lru: dict[int, OrderedDict] = {c: OrderedDict() for c in args.capacities}
+    served = dict.fromkeys(args.capacities, 0)
+    trials_seen = [0]
+
+    def replay(keys: list[str]) -> None:
+        """``keys`` (a frame's trials, in order) through each LRU cache."""
+        trials_seen[0] += len(keys)
+        for capacity, cache in lru.items():
+            for key in dict.fromkeys(keys):
+                if key in cache:
+                    served[capacity] += keys.count(key)
+                    cache.move_to_end(key)
+                else:
+                    served[capacity] += keys.count(key) - 1  # the frame's later trials
+                    cache[key] = None
+                    if len(cache) > capacity:
+                        cache.popitem(last=False)
 
     def plan_only(self, detector, frame_index, frame, detections) -> civ.CIVResult:
         checked, trials = self.plan(frame_index, frame, detections)
         planned[-1].update(t.key for t in trials)
+        replay([t.key for t in trials])
         calls[0] += 1
         none = np.zeros(len(checked))
         return civ.CIVResult(checked, none.astype(np.int64), none, none.astype(bool), 0.0,
@@ -66,6 +89,10 @@ def main() -> None:
               f"{time.perf_counter() - start:.0f} s", flush=True)
         seen |= keys
     print(f"stitched images over {args.episodes} episodes: {len(seen)}")
+    for capacity in args.capacities:
+        print(f"an LRU cache of {capacity} images serves "
+              f"{100 * served[capacity] / max(trials_seen[0], 1):.1f}% of the "
+              f"{trials_seen[0]} trials")
 
 
 if __name__ == "__main__":

@@ -449,14 +449,16 @@ def test_the_run_records_the_share_of_civ_trials_served_from_the_cache(root):
         def get_env(self):
             return Envs()
 
-    callback = CIVCacheShare(every=10)
+    earlier = [{"timesteps": 2, "civ_trials": 1, "stitched_images_extracted": 1,
+                "share_from_cache": 0.0}]  # a part before, as the checkpoints' state holds it
+    callback = CIVCacheShare(every=10, marks=earlier)
     callback.model = Model()
     for steps, counts in ((4, [(8, 8), (0, 0)]), (10, [(20, 12), (10, 3)]),
                           (16, [(30, 12), (10, 3)])):
         callback.num_timesteps, Envs.counts = steps, counts
         callback._on_step()
     callback._on_training_end()
-    assert callback.marks == [
+    assert callback.marks is earlier and callback.marks[1:] == [
         {"timesteps": 10, "civ_trials": 30, "stitched_images_extracted": 15,
          "share_from_cache": 0.5},
         {"timesteps": 16, "civ_trials": 10, "stitched_images_extracted": 0,
