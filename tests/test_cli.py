@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import gymnasium as gym
+import numpy as np
 import pytest
 
 from wsl_gym.cli import build_parser, main
@@ -129,22 +130,26 @@ def test_civ_rows_on_disk_reaches_the_env_of_train_benchmark_and_evaluate(tiny_f
     assert env.unwrapped.civ.rows_on_disk
 
 
-def test_civ_approximations_reach_the_env_only_when_named(tiny_features):
+def test_civ_and_seed_row_settings_reach_the_env_only_when_named(tiny_features):
     from wsl_gym.cli import _benchmark_settings, _env_settings
 
     parser = build_parser()
-    flags = ["--civ-rows", "int16", "--civ-proposals", "100"]
+    flags = ["--civ-rows", "int16", "--civ-proposals", "100", "--seed-rows", "int16"]
     train = parser.parse_args(["train", "--out", "m", *flags])
     bench = parser.parse_args(["benchmark", *flags])
     evaluate = parser.parse_args(["evaluate", "--policy", "m.zip", "--civ-proposals", "50"])
     assert _env_settings(train)["civ"] == {"rows": "int16", "proposals": 100}
-    assert _benchmark_settings(bench) == {"civ": {"rows": "int16", "proposals": 100}}
+    assert _env_settings(train)["seed_rows"] == "int16"
+    assert _benchmark_settings(bench) == {"civ": {"rows": "int16", "proposals": 100},
+                                          "seed_rows": "int16"}
     assert _benchmark_settings(evaluate) == {"civ": {"proposals": 50}}
     assert "civ" not in _env_settings(parser.parse_args(["train", "--out", "m"]))
     env = gym.make("wsl_gym/StreamLabeling-v0", scenario=tiny_features[0].root,
                    **_benchmark_settings(bench))
     assert env.unwrapped.civ.config.rows == "int16"
     assert env.unwrapped.civ.config.proposals == 100
+    env.reset(seed=0)
+    assert env.unwrapped._val._kernel.dtype == np.int16
     with pytest.raises(SystemExit):
         parser.parse_args(["train", "--out", "m", "--civ-proposals", "0"])
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from wsl_gym.detector.rows import THREADED_ROWS, rows_matmul
+from wsl_gym.detector.rows import THREADED_ROWS, quantise_rows, quantised_matmul, rows_matmul
 
 
 @pytest.fixture(scope="module")
@@ -64,3 +64,30 @@ def test_rows_matmul_refuses_what_it_cannot_multiply(rows):
         rows_matmul(A[:10], B[:999])
     with pytest.raises(TypeError, match="float32 or float64 rows.*int64"):
         rows_matmul(np.ones((3, 1000), dtype=np.int64), B)
+
+
+def test_quantised_rows_are_within_half_a_step_and_their_product_is_theirs(rows):
+    """int16 rows with one scale per row: each entry within half its row's step of the
+    float32 row; their product is the dense product of the dequantised rows, each row the
+    same bits alone or in any batch, on 1 or 2 threads."""
+    A, B = rows
+    Q, scale = quantise_rows(A)
+    assert Q.dtype == np.int16 and scale.dtype == np.float32 and scale.shape == (len(A),)
+    assert (np.abs(Q.astype(np.float64) * scale[:, None] - A) <= scale[:, None] * 0.502).all()  # float32 division
+    dequantised = Q.astype(np.float64) * scale[:, None]
+    reference = quantised_matmul(Q, scale, B)
+    np.testing.assert_allclose(reference, dequantised @ B.astype(np.float64), rtol=0,
+                               atol=2e-4)
+    before = torch.get_num_threads()
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            for lo, hi in ((0, 1), (5, 300), (3, THREADED_ROWS + 3), (150, len(A))):
+                np.testing.assert_array_equal(quantised_matmul(Q[lo:hi], scale[lo:hi], B),
+                                              reference[lo:hi])
+    finally:
+        torch.set_num_threads(before)
+    zero, zero_scale = quantise_rows(np.zeros((2, 7), np.float32))
+    assert (zero == 0).all() and (zero_scale == 1).all()
+    with pytest.raises(TypeError, match="int16"):
+        quantised_matmul(A[:3], scale[:3], B)

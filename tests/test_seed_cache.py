@@ -146,3 +146,39 @@ def test_a_full_disk_fails_a_seeds_rows_cleanly_and_they_come_back(tiny_features
     bank = assets.bank("test")
     assert list(features.glob(f"{assets.cache.name}.test.*.npy"))
     assert len(bank) and np.isfinite(bank.kernel_block(np.arange(len(bank)))).all()
+
+
+def test_int16_seed_rows_halve_the_kernel_files_and_score_within_their_rounding(
+        tiny_features, tmp_path):
+    """``rows="int16"``: the kernel file at half the bytes beside its scales; scores within
+    the rounding bound (half a step per entry times ``|beta|_1``) of the float32 rows'; a
+    frame scored alone has the bits of its block; the files read back the same; a file of
+    the other dtype under a name is an error naming the cache."""
+    scenario, _ = tiny_features
+    root = copytree(scenario.root, tmp_path / "tiny",
+                    ignore=lambda _, names: [n for n in names if n.startswith("seed-")])
+    assets = load_assets(root, DetectorConfig(seed=1))
+    exact, half = assets.bank("val"), assets.bank("val", rows="int16")
+    prefix = f"{assets.cache.name}.val"
+    sizes = {p.name.removeprefix(prefix): p.stat().st_size
+             for p in (root / "features").glob(f"{prefix}.*.npy")}
+    assert set(sizes) == {".kernel.npy", ".refine.npy", ".kernel-int16.npy",
+                          ".scale-int16.npy"}
+    assert sizes[".kernel-int16.npy"] < 0.51 * sizes[".kernel.npy"]
+    frames = np.arange(len(exact))
+    beta = assets.seed._beta32
+    S, S16 = exact.scores_block(frames, beta), half.scores_block(frames, beta)
+    bound = half._scale[..., None] * 0.502 * np.abs(beta).sum(0) + 1e-5
+    assert (np.abs(S16 - S) <= bound).all()
+    for i in (0, len(half) - 1):
+        np.testing.assert_array_equal(half.frame_scores(i, beta), S16[i, :half.counts[i]])
+        np.testing.assert_allclose(half.kernel(i), exact.kernel(i), atol=2e-5)
+    assert abs(assets.seed.evaluate(half).map - assets.seed.evaluate(exact).map) < 0.01
+    reopened = load_assets(root, DetectorConfig(seed=1)).bank("val", rows="int16")
+    np.testing.assert_array_equal(reopened.scores_block(frames, beta), S16)
+    wrong = root / "features" / f"{prefix}.kernel-int16.npy"
+    np.save(wrong, np.zeros((1, 2, 3), np.float32))
+    with pytest.raises(ValueError, match=f"{prefix}.*delete it"):
+        load_assets(root, DetectorConfig(seed=1)).bank("val", rows="int16")
+    with pytest.raises(ValueError, match="rows"):
+        assets.seed.bank(assets.features["val"], scenario.splits["val"], rows="float16")

@@ -172,7 +172,7 @@ def _seed_entries(features: Path) -> list[CacheEntry]:
         if data:
             # the detector first: a seed whose pickle is gone is absent, and is fitted
             # again, the same; then each split's kernel rows, whose file marks them there
-            data.sort(key=lambda p: (p.suffix != ".pkl", not p.name.endswith(".kernel.npy")))
+            data.sort(key=lambda p: (p.suffix != ".pkl", ".kernel" not in p.name))
             locks = sorted({p for p in paths if p.suffix == ".lock"}
                            | {features / f"seed-detector-{key}.inuse"})
             entries.append(CacheEntry(features.parent, "seed", key, data, locks,

@@ -215,16 +215,17 @@ def _env_settings(args: argparse.Namespace) -> dict:
             "pseudo_label": args.pseudo_label,
             "cross_validate": not (args.no_civ or args.query_only),
             "allow_pseudo_label": not args.query_only, "observation": args.observation,
-            "label_cost": args.label_cost, **_civ_rows_setting(args)}
+            "label_cost": args.label_cost, **_rows_settings(args)}
 
 
-def _civ_rows_setting(args: argparse.Namespace) -> dict:
-    """``--civ-rows-on-disk``, ``--civ-rows`` and ``--civ-proposals`` as env settings; each
-    absent when not given, so records stay as before."""
+def _rows_settings(args: argparse.Namespace) -> dict:
+    """``--civ-rows-on-disk``, ``--civ-rows``, ``--civ-proposals`` and ``--seed-rows`` as
+    env settings; each absent when not given, so records stay as before."""
     civ = {**({} if args.civ_rows is None else {"rows": args.civ_rows}),
            **({} if args.civ_proposals is None else {"proposals": args.civ_proposals})}
     return {**({"civ_rows_on_disk": True} if args.civ_rows_on_disk else {}),
-            **({"civ": civ} if civ else {})}
+            **({"civ": civ} if civ else {}),
+            **({} if args.seed_rows is None else {"seed_rows": args.seed_rows})}
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -384,7 +385,7 @@ def _add_window_argument(p: argparse.ArgumentParser) -> None:
                    "whole stream)")
 
 
-def _add_civ_rows_argument(p: argparse.ArgumentParser) -> None:
+def _add_rows_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--civ-rows-on-disk", action="store_true",
                    help="keep CIV's stitched images' kernel rows on disk (same results; later "
                    "episodes of a detector seed read them instead of computing them; ~1.5 MB "
@@ -396,6 +397,10 @@ def _add_civ_rows_argument(p: argparse.ArgumentParser) -> None:
                    help="CIV scores the first N RoIs of a stitched image by objectness (an "
                    "approximation: N/300 of the bytes, so a bounded cache holds 300/N times "
                    "the images; default: all, exact; docs/civ.md)")
+    p.add_argument("--seed-rows", default=None, choices=["float32", "int16"],
+                   help="how the seed's kernel rows of the stream, val and test splits are "
+                   "kept: float32 (the default) or int16 (half the seed cache; "
+                   "docs/caches.md)")
 
 
 def _add_engine_arguments(p: argparse.ArgumentParser) -> None:
@@ -411,7 +416,7 @@ def _benchmark_settings(args: argparse.Namespace) -> dict:
     """The env settings of ``--window`` (none for the whole stream) and
     ``--civ-rows-on-disk``."""
     return {**({} if args.window is None else {"window": args.window}),
-            **_civ_rows_setting(args)}
+            **_rows_settings(args)}
 
 
 def _add_env_arguments(p: argparse.ArgumentParser) -> None:
@@ -433,7 +438,7 @@ def _add_env_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--label-cost", type=float, default=0.1,
                    help="reward charged per query, in val mAP points (default 0.1; 0: the "
                    "benchmark's own objective, test mAP at a budget, whatever it costs)")
-    _add_civ_rows_argument(p)
+    _add_rows_arguments(p)
 
 
 def _cache_scenarios(args: argparse.Namespace) -> list[Path]:
@@ -626,7 +631,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "paths module:attr of a Policy class or factory (given seed=TRIAL when "
                    "it takes a seed, else TRIAL when it takes one argument)")
     _add_window_argument(p)
-    _add_civ_rows_argument(p)
+    _add_rows_arguments(p)
     _add_engine_arguments(p)
     p.set_defaults(func=_cmd_benchmark)
 
@@ -689,7 +694,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("results"), help="benchmark folder")
     p.add_argument("--jobs", type=int, default=jobs_default, help="worker processes")
     _add_window_argument(p)
-    _add_civ_rows_argument(p)
+    _add_rows_arguments(p)
     _add_engine_arguments(p)
     p.set_defaults(func=_cmd_evaluate)
 

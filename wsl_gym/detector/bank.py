@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+from contextlib import ExitStack
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -30,10 +31,14 @@ from wsl_gym._io import atomic_npy, file_lock
 from wsl_gym.data.boxes import as_boxes, box_iou
 from wsl_gym.data.scenario import Frame, frame_annotations
 from wsl_gym.detector.falkon import GaussianKernel, whiten
-from wsl_gym.detector.rows import rows_matmul
+from wsl_gym.detector.rows import quantise_rows, quantised_matmul, rows_matmul
 from wsl_gym.metrics.voc import StackedBoxes, stack_records
 
-__all__ = ["Detections", "FeatureBasis", "FrameBank", "FrameExamples", "ground_truth_examples"]
+__all__ = ["BANK_ROWS", "Detections", "FeatureBasis", "FrameBank", "FrameExamples",
+           "ground_truth_examples"]
+
+BANK_ROWS = ("float32", "int16")
+"""How a :class:`FrameBank` keeps its kernel rows."""
 
 NORM_TARGET = 20.0
 """Mean norm of the centred seed features after normalisation (the reference code's 20)."""
@@ -259,12 +264,19 @@ class FrameBank:
     share one copy in the page cache and nothing is recomputed. ``device`` (e.g.
     ``"cuda"``): where kernel rows are computed and where :meth:`scores_block` multiplies
     them (the split's rows are copied there on first use); ``"cpu"`` keeps everything in
-    (shared) host memory.
+    (shared) host memory. ``rows``: how the kernel rows are kept, ``"float32"`` (the
+    default) or ``"int16"`` (each row quantised with a scale of its own,
+    :func:`~wsl_gym.detector.rows.quantise_rows`, and multiplied as it is:
+    :func:`~wsl_gym.detector.rows.quantised_matmul`): half the bytes, in memory and in
+    ``<cache>.kernel-int16.npy`` beside ``<cache>.scale-int16.npy``.
     """
 
     def __init__(self, features, frames: tuple[Frame, ...] | list[Frame], basis: FeatureBasis,
                  negative_iou: float = 0.3, refine_min_iou: float = 0.6,
-                 cache: str | Path | None = None, device: torch.device | str = "cpu") -> None:
+                 cache: str | Path | None = None, device: torch.device | str = "cpu",
+                 rows: str = "float32") -> None:
+        if rows not in BANK_ROWS:
+            raise ValueError(f"FrameBank rows must be one of {BANK_ROWS} (found {rows!r})")
         if len(features) != len(frames):
             raise ValueError(f"features cover {len(features)} frames but {len(frames)} frames "
                              f"were given")
@@ -274,6 +286,7 @@ class FrameBank:
         self.negative_iou = negative_iou
         self.refine_min_iou = refine_min_iou
         self.cache = None if cache is None else Path(cache)
+        self.rows = rows
         self.device = checked_device(device)
         self._device_kernel: torch.Tensor | None = None
         self._ground_truth: dict[int, FrameExamples] = {}
@@ -283,14 +296,9 @@ class FrameBank:
         self.sizes = np.array([[f.width, f.height] for f in self.frames],
                               dtype=np.float64).reshape(n, 2)
         cached = self._open_cache() if self.cache is not None else None
-        if cached is not None:
-            self._kernel, self._refine = cached
-            self._ready = np.ones(n, dtype=bool)
-        else:
-            self._kernel = np.zeros((n, p, basis.n_centers), dtype=np.float32)
-            self._refine = np.zeros((n, p, basis.refine_dims(features.roi_features.shape[2])),
-                                    dtype=np.float32)
-            self._ready = np.zeros(n, dtype=bool)
+        self._ready = np.full(n, cached is not None)
+        self._kernel, self._refine, self._scale = cached or self._arrays(
+            [np.zeros(shape, dtype) for shape, dtype in self._layout()])
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -300,11 +308,28 @@ class FrameBank:
         """The frames' ground truth as the metrics take it (validated once)."""
         return stack_records(frame_annotations(self.frames), "annotations", "difficult")
 
-    def _cache_paths(self) -> tuple[Path, Path]:
-        return (self.cache.with_name(self.cache.name + ".kernel.npy"),
-                self.cache.with_name(self.cache.name + ".refine.npy"))
+    def _layout(self) -> list[tuple[tuple[int, ...], type]]:
+        """Shapes and dtypes of the kernel rows, the refinement features and, for int16
+        rows, the rows' scales."""
+        n, p = self.features.boxes.shape[:2]
+        layout = [((n, p, self.basis.n_centers), np.dtype(self.rows)),
+                  ((n, p, self.basis.refine_dims(self.features.roi_features.shape[2])),
+                   np.dtype(np.float32))]
+        return layout + ([((n, p), np.dtype(np.float32))] if self.rows == "int16" else [])
 
-    def _open_cache(self) -> tuple[np.ndarray, np.ndarray] | None:
+    @staticmethod
+    def _arrays(arrays: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(kernel rows, refinement features, scales or None) of :meth:`_layout`'s arrays."""
+        return arrays[0], arrays[1], arrays[2] if len(arrays) == 3 else None
+
+    def _cache_paths(self) -> tuple[Path, ...]:
+        """The files of :meth:`_layout`'s arrays; the first (kernel rows) marks the cache."""
+        kernel = "kernel" if self.rows == "float32" else "kernel-int16"
+        scale = ["scale-int16"] if self.rows == "int16" else []
+        return tuple(self.cache.with_name(f"{self.cache.name}.{part}.npy")
+                     for part in [kernel, "refine", *scale])
+
+    def _open_cache(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
         """The cached arrays, memory-mapped copy-on-write, checked against this split;
         None when they are not there (never written, or pruned: a map opened before its
         file was deleted stays valid)."""
@@ -315,14 +340,11 @@ class FrameBank:
                            for path in self._cache_paths())
         except FileNotFoundError:
             return None
-        n, p = self.features.boxes.shape[:2]
-        expected = ((n, p, self.basis.n_centers),
-                    (n, p, self.basis.refine_dims(self.features.roi_features.shape[2])))
-        found = tuple(a.shape for a in arrays)
-        if found != expected:
-            raise ValueError(f"kernel-row cache {self.cache} holds arrays of shapes {found}, "
-                             f"expected {expected}; delete it to rebuild")
-        return arrays
+        found = [(a.shape, a.dtype) for a in arrays]
+        if found != self._layout():
+            raise ValueError(f"kernel-row cache {self.cache} holds arrays (shape, dtype) "
+                             f"{found}, expected {self._layout()}; delete it to rebuild")
+        return self._arrays(list(arrays))
 
     def _check_index(self, i: int) -> int:
         if not (isinstance(i, int | np.integer) and 0 <= i < len(self)):
@@ -331,20 +353,25 @@ class FrameBank:
         return int(i)
 
     def _fill(self, indices: np.ndarray, kernel: np.ndarray | None = None,
-              refine: np.ndarray | None = None) -> None:
+              refine: np.ndarray | None = None, scale: np.ndarray | None = None) -> None:
         indices = np.asarray(indices, dtype=np.int64)
         todo = indices[~self._ready[indices]]
         if not len(todo):
             return
         kernel = self._kernel if kernel is None else kernel
         refine = self._refine if refine is None else refine
+        scale = self._scale if scale is None else scale
         counts = self.counts[todo]
         X = np.concatenate([self.features.proposals(i)[2] for i in todo])
         K, R = self.basis.scoring_rows(X, self.device)
+        if self.rows == "int16":
+            K, S = quantise_rows(K)
         offsets = np.concatenate([[0], np.cumsum(counts)])
         for i, lo, hi in zip(todo, offsets[:-1], offsets[1:], strict=True):
             kernel[i, :hi - lo] = K[lo:hi]
             refine[i, :hi - lo] = R[lo:hi]
+            if scale is not None:
+                scale[i, :hi - lo] = S[lo:hi]
             self._ready[i] = True
 
     def precompute(self, batch: int = 32) -> FrameBank:
@@ -353,51 +380,74 @@ class FrameBank:
         if self._ready.all():
             return self
         if self.cache is None:
-            self._fill_all(batch, self._kernel, self._refine)
+            self._fill_all(batch, self._kernel, self._refine, self._scale)
             return self
         with file_lock(self.cache.with_name(self.cache.name + ".lock")):
             if not self._cache_paths()[0].exists():
                 self._write_cache(batch)
-            self._kernel, self._refine = self._open_cache()  # in the lock: pruning waits
+            # in the lock: pruning waits
+            self._kernel, self._refine, self._scale = self._open_cache()
         self._ready[:] = True
         return self
 
     def _write_cache(self, batch: int) -> None:
-        kernel_path, refine_path = self._cache_paths()
         done = self._ready.copy()
         try:
-            # the kernel file, whose presence marks the cache, is renamed into place last
-            with atomic_npy(kernel_path, self._kernel.shape) as kernel, \
-                    atomic_npy(refine_path, self._refine.shape) as refine:
-                kernel[done], refine[done] = self._kernel[done], self._refine[done]
-                self._fill_all(batch, kernel, refine)
+            with ExitStack() as stack:  # the kernel file, which marks the cache, renamed last
+                files = [stack.enter_context(atomic_npy(path, shape, dtype)) for path,
+                         (shape, dtype) in zip(self._cache_paths(), self._layout(), strict=True)]
+                mine = [a for a in (self._kernel, self._refine, self._scale) if a is not None]
+                for file, array in zip(files, mine, strict=True):
+                    file[done] = array[done]
+                self._fill_all(batch, *self._arrays(files))
         except BaseException:
             self._ready[:] = done  # the rows filled went to the discarded files only
             raise
 
-    def _fill_all(self, batch: int, kernel: np.ndarray, refine: np.ndarray) -> None:
-        """Fill every frame not ready yet into ``kernel`` and ``refine``, ``batch`` at a time."""
+    def _fill_all(self, batch: int, kernel: np.ndarray, refine: np.ndarray,
+                  scale: np.ndarray | None) -> None:
+        """Fill every frame not ready yet into ``kernel``, ``refine`` and ``scale``, ``batch``
+        at a time."""
         for start in range(0, len(self), batch):
-            self._fill(np.arange(start, min(start + batch, len(self))), kernel, refine)
+            self._fill(np.arange(start, min(start + batch, len(self))), kernel, refine, scale)
 
     def kernel_block(self, frames: np.ndarray) -> np.ndarray:
-        """Kernel rows ``(F, P, M)`` of ``frames`` (a view when they are consecutive)."""
-        return self._block(self._kernel, frames)
+        """Kernel rows ``(F, P, M)`` float32 of ``frames`` (a view when they are consecutive
+        and the rows float32; int16 rows are scaled into a new array)."""
+        K = self._block(self._kernel, frames)
+        if self._scale is None:
+            return K
+        return K.astype(np.float32) * self._block(self._scale, frames)[..., None]
 
     def scores_block(self, frames: np.ndarray, beta: np.ndarray) -> np.ndarray:
         """Class scores ``(F, P, k)`` float32 of ``frames``: their kernel rows times
         ``beta: (M, k)`` float32, on the bank's device."""
-        if self.device.type == "cpu":
-            K = self.kernel_block(frames)
-            return rows_matmul(K.reshape(-1, K.shape[2]), beta).reshape(*K.shape[:2], -1)
-        return self._device_scores(frames, beta)
+        if self.device.type != "cpu":
+            return self._device_scores(frames, beta)
+        K = self._block(self._kernel, frames)
+        flat = K.reshape(-1, K.shape[2])
+        if self._scale is None:
+            return rows_matmul(flat, beta).reshape(*K.shape[:2], -1)
+        scale = self._block(self._scale, frames).reshape(-1)
+        return quantised_matmul(flat, scale, beta).reshape(*K.shape[:2], -1)
+
+    def frame_scores(self, i: int, beta: np.ndarray) -> np.ndarray:
+        """Class scores ``(P_i, k)`` float32 of frame ``i``'s proposals: its kernel rows
+        times ``beta: (M, k)`` float32 (the bits of :meth:`scores_block`'s)."""
+        i = self._check_index(i)
+        self._fill(np.array([i]))
+        n = int(self.counts[i])
+        if self._scale is None:
+            return rows_matmul(self._kernel[i, :n], beta)
+        return quantised_matmul(self._kernel[i, :n], self._scale[i, :n], beta)
 
     def _device_scores(self, frames: np.ndarray, beta: np.ndarray) -> np.ndarray:
         """:meth:`scores_block` on ``device``, where the split's rows are copied once (a
         view of the host arrays on the CPU)."""
         if self._device_kernel is None:
             self.precompute()
-            self._device_kernel = torch.from_numpy(self._kernel).to(self.device)
+            self._device_kernel = torch.from_numpy(
+                self.kernel_block(np.arange(len(self)))).to(self.device)
         index = torch.as_tensor(frames, device=self.device)
         return (self._device_kernel[index] @ torch.from_numpy(beta).to(self.device)
                 ).cpu().numpy()
@@ -413,10 +463,13 @@ class FrameBank:
         return array[frames]
 
     def kernel(self, i: int) -> np.ndarray:
-        """Kernel rows ``(P_i, M)`` float32 of frame ``i``'s proposals."""
+        """Kernel rows ``(P_i, M)`` float32 of frame ``i``'s proposals (int16 rows scaled)."""
         i = self._check_index(i)
         self._fill(np.array([i]))
-        return self._kernel[i, :int(self.counts[i])]
+        n = int(self.counts[i])
+        if self._scale is None:
+            return self._kernel[i, :n]
+        return self._kernel[i, :n].astype(np.float32) * self._scale[i, :n, None]
 
     def refine_features(self, i: int) -> np.ndarray:
         """Refinement features ``(P_i, r)`` float32 of frame ``i``'s proposals."""

@@ -392,18 +392,18 @@ class OnlineDetector:
     # --- prediction -------------------------------------------------------------------
 
     def bank(self, features, frames, cache: str | Path | None = None,
-             device: str = "cpu") -> FrameBank:
+             device: str = "cpu", rows: str = "float32") -> FrameBank:
         """A :class:`FrameBank` of a split's cached features for this detector's basis
         (``cache``: where its kernel rows are kept on disk; ``device``: where they are
-        computed and multiplied; see :class:`FrameBank`)."""
+        computed and multiplied; ``rows``: float32 or int16; see :class:`FrameBank`)."""
         self._check_fitted()
         return FrameBank(features, frames, self.basis_, self.config.negative_iou,
-                         self.config.refine_min_iou, cache, device)
+                         self.config.refine_min_iou, cache, device, rows)
 
     def scores(self, bank: FrameBank, i: int) -> np.ndarray:
         """Class scores ``(P_i, k)`` float32 of frame ``i``'s proposals."""
         self._check_bank(bank)
-        return rows_matmul(bank.kernel(i), self._beta32)
+        return bank.frame_scores(i, self._beta32)
 
     def score_rows(self, phi: np.ndarray) -> np.ndarray:
         """Class scores ``(n, k)`` float32 from whitened kernel rows ``phi: (n, M)``

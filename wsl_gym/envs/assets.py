@@ -80,13 +80,13 @@ class Assets:
     cache: Path
     fit_seconds: float | None = None
 
-    def bank(self, split: str, device: str = "cpu") -> FrameBank:
+    def bank(self, split: str, device: str = "cpu", rows: str = "float32") -> FrameBank:
         """The seed's :class:`~wsl_gym.detector.bank.FrameBank` of ``split``, its kernel
-        rows computed once per seed (on ``device``) and memory-mapped from
-        ``<cache>.<split>.*.npy``."""
+        rows (``rows``: float32 or int16) computed once per seed (on ``device``) and
+        memory-mapped from ``<cache>.<split>.*.npy``."""
         bank = self.seed.bank(self.features[split], self.scenario.splits[split],
                               cache=self.cache.with_name(f"{self.cache.name}.{split}"),
-                              device=device).precompute()
+                              device=device, rows=rows).precompute()
         self.prune()  # its rows may be new, and other processes' seeds too
         return bank
 

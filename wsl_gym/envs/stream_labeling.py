@@ -15,7 +15,7 @@ from gymnasium import spaces
 from wsl_gym._device import checked_device
 from wsl_gym.data.boxes import box_iou
 from wsl_gym.data.images import read_image
-from wsl_gym.detector.bank import Detections
+from wsl_gym.detector.bank import BANK_ROWS, Detections
 from wsl_gym.detector.online import DETECTION_THRESHOLD, DetectorConfig
 from wsl_gym.envs.assets import load_assets
 from wsl_gym.metrics.errors import stacked_top_detection_errors
@@ -69,7 +69,10 @@ class StreamLabelingConfig:
     later episodes and processes of the same seed score them there instead of computing
     them again; the whole CIV cache stays within what the scenario's seed caches leave of
     ``WSL_GYM_CACHE_GB`` (10), at most ``WSL_GYM_CIV_CACHE_GB`` (8), the least recently
-    used images out (:mod:`wsl_gym.scoring.civ_store`). ``device``: where
+    used images out (:mod:`wsl_gym.scoring.civ_store`). ``seed_rows``: how the seed's
+    kernel rows of the stream, val and test splits are kept, ``"float32"`` (the default) or
+    ``"int16"`` (one scale per row: half the seed cache's bytes; val and test mAP move by
+    up to 4e-4 on ``large-shift``, docs/caches.md). ``device``: where
     CIV's feature extractor, the kernel rows and the detector's products over many frames
     run (``"cpu"``, or ``"cuda"`` where torch has a GPU; results move in the last bits
     across devices). ``observation``: ``"v0"`` (11 entries), ``"v1"`` (those and 7 of
@@ -92,6 +95,7 @@ class StreamLabelingConfig:
     allow_pseudo_label: bool = True
     report_test: bool = True
     civ_rows_on_disk: bool = True
+    seed_rows: Literal["float32", "int16"] = "float32"
     device: str = "cpu"
     observation: Literal["v0", "v1", "v2"] = "v0"
     detector: DetectorConfig = field(default_factory=DetectorConfig)
@@ -120,6 +124,8 @@ class StreamLabelingConfig:
         if self.observation not in OBSERVATIONS:
             raise ValueError(f"observation must be one of {sorted(OBSERVATIONS)} "
                              f"(found {self.observation!r})")
+        if self.seed_rows not in BANK_ROWS:
+            raise ValueError(f"seed_rows must be one of {BANK_ROWS} (found {self.seed_rows!r})")
         checked_device(self.device)
 
 
@@ -297,7 +303,7 @@ class StreamLabelingEnv(gym.Env):
         self.scenario = assets.scenario
         self.seed_detector = assets.seed
         self.seed_cache = assets.cache
-        self._stream, self._val, self._test = (assets.bank(s, cfg.device)
+        self._stream, self._val, self._test = (assets.bank(s, cfg.device, cfg.seed_rows)
                                                for s in ("stream", "val", "test"))
         self._image_features = np.asarray(assets.features["stream"].image_features,
                                           dtype=np.float32)

@@ -46,6 +46,7 @@ import numpy as np
 
 from wsl_gym._io import InUse, file_lock
 from wsl_gym.cache import cache_budget, gigabytes, seed_bytes
+from wsl_gym.detector.rows import quantise_rows
 
 __all__ = ["ROWS_KINDS", "RowsStore", "quantise_rows", "quantised_scores"]
 
@@ -60,15 +61,6 @@ MIN_SLOTS = 64
 """Slots a store may always hold, whatever its bound (a bound below it is raised to it)."""
 KEY_BYTES = 32
 _SEQ, _STAMP, _COUNT, _SUM, _KEY = 0, 8, 16, 24, 32  # offsets in a slot header
-
-
-def quantise_rows(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(q: (n, M) int16, scale: (n,) float32)`` with ``phi[i] ~= scale[i] * q[i]``."""
-    phi = np.asarray(phi, dtype=np.float32)
-    peak = np.abs(phi).max(1) if phi.size else np.zeros(len(phi), np.float32)
-    scale = np.where(peak > 0, peak / np.float32(32767), np.float32(1)).astype(np.float32)
-    q = np.rint(phi / scale[:, None])
-    return np.clip(q, -32767, 32767).astype(np.int16), scale
 
 
 @numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
