@@ -73,8 +73,9 @@ def test_quantised_rows_are_within_half_a_step_and_their_product_is_theirs(rows)
     A, B = rows
     Q, scale = quantise_rows(A)
     assert Q.dtype == np.int16 and scale.dtype == np.float32 and scale.shape == (len(A),)
-    assert (np.abs(Q.astype(np.float64) * scale[:, None] - A) <= scale[:, None] * 0.502).all()  # float32 division
     dequantised = Q.astype(np.float64) * scale[:, None]
+    # half a step, and float32's rounding of the division
+    assert (np.abs(dequantised - A) <= scale[:, None] * 0.502).all()
     reference = quantised_matmul(Q, scale, B)
     np.testing.assert_allclose(reference, dequantised @ B.astype(np.float64), rtol=0,
                                atol=2e-4)
