@@ -9,10 +9,13 @@ of the env's per-step cost. Goals: >= 1,000 steps/s for ``--window 300 --budget 
 --query-only`` (the regime the learned agents train in: 300-frame windows, no pseudo-labels,
 no CIV) and >= 300 steps/s warm with CIV and pseudo-labels (``--window 300 --budget 20
 --no-test-report``, run twice: the second run reads every stitched image from the disk
-cache the first one filled).
+cache the first one filled). ``--seed-rows both`` also makes an env whose seed rows are
+int16 and plays each episode on both, alternating, then prints the int16 env's figure and
+its ratio to the float32 one's (the ``random policy`` line stays the float32 env's).
 
     python benchmarks/env_speed.py [--scenario large-shift] [--episodes 2] [--query-only]
         [--observation v1] [--civ-rows-in-memory] [--civ-rows float32|int16]
+        [--civ-proposals N] [--seed-rows float32|int16|both]
 """
 
 from __future__ import annotations
@@ -56,32 +59,49 @@ def main() -> None:
                              "features, kept in memory only")
     parser.add_argument("--civ-rows", default=None, choices=["float32", "int16"],
                         help="CIVConfig.rows (default: the env's, float32)")
+    parser.add_argument("--civ-proposals", type=int, default=None,
+                        help="CIVConfig.proposals (default: the env's, all RoIs)")
+    parser.add_argument("--seed-rows", default="float32", choices=["float32", "int16", "both"],
+                        help="the env's seed_rows; both: float32 and int16 envs, alternating")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    start = time.perf_counter()
-    env = gym.make(wsl_gym.ENV_IDS[0], scenario=args.scenario, window=args.window,
-                   budget=args.budget, cross_validate=not args.query_only,
-                   allow_pseudo_label=not args.query_only, report_test=not args.no_test_report,
-                   device=args.device, observation=args.observation,
-                   civ_rows_on_disk=args.civ_rows_on_disk,
-                   **({} if args.civ_rows is None else {"civ": {"rows": args.civ_rows}}))
-    print(f"make: {time.perf_counter() - start:.1f} s")
-    steps, seconds = run(env, "random", 0)
-    print(f"warm-up episode: {steps} steps in {seconds:.1f} s ({steps / seconds:.0f} steps/s)")
-    rates = []
-    total_steps = total_seconds = 0.0
+    civ = {**({} if args.civ_rows is None else {"rows": args.civ_rows}),
+           **({} if args.civ_proposals is None else {"proposals": args.civ_proposals})}
+    kinds = ["float32", "int16"] if args.seed_rows == "both" else [args.seed_rows]
+    envs = {}
+    for kind in kinds:
+        start = time.perf_counter()
+        envs[kind] = gym.make(
+            wsl_gym.ENV_IDS[0], scenario=args.scenario, window=args.window,
+            budget=args.budget, cross_validate=not args.query_only,
+            allow_pseudo_label=not args.query_only, report_test=not args.no_test_report,
+            device=args.device, observation=args.observation,
+            civ_rows_on_disk=args.civ_rows_on_disk, seed_rows=kind,
+            **({"civ": civ} if civ else {}))
+        print(f"make ({kind} seed rows): {time.perf_counter() - start:.1f} s")
+    for kind, e in envs.items():
+        steps, seconds = run(e, "random", 0)
+        print(f"warm-up episode ({kind} seed rows): {steps} steps in {seconds:.1f} s "
+              f"({steps / seconds:.0f} steps/s)")
+    rates = {kind: [] for kind in envs}
+    totals = {kind: [0, 0.0] for kind in envs}
     for k in range(args.episodes):
-        steps, seconds = run(env, "random", k + 1)
-        rates.append(steps / seconds)
-        total_steps += steps
-        total_seconds += seconds
-    rate = total_steps / total_seconds
+        for kind, e in envs.items():
+            steps, seconds = run(e, "random", k + 1)
+            rates[kind].append(steps / seconds)
+            totals[kind][0] += steps
+            totals[kind][1] += seconds
+    rate_of = {kind: steps / seconds for kind, (steps, seconds) in totals.items()}
+    env, rate, rates = envs[kinds[0]], rate_of[kinds[0]], rates[kinds[0]]
     steps, seconds = run(env, "skip", 99)
     floor = steps / seconds
     goal = 1000 if args.query_only else 300
     print(f"random policy: {rate:.0f} steps/s over {args.episodes} episodes (goal {goal}; "
           f"slowest episode {min(rates):.0f}); skip-only {floor:.0f} steps/s "
           f"(ratio {rate / floor:.2f})")
+    if len(kinds) == 2:
+        print(f"seed rows int16: {rate_of['int16']:.0f} steps/s over the same episodes, "
+              f"alternating (ratio to float32 {rate_of['int16'] / rate:.2f})")
     # where a step's time goes: a retrain pays the val mAP, every step a prediction
     u = env.unwrapped
     start = time.perf_counter()
