@@ -54,7 +54,7 @@ def main() -> None:
               f"{diff[2]:.1e} (goal <= 0.002)")
     cache = envs["float32"].unwrapped.seed_cache
     for kind, parts in (("float32", ["kernel", "refine"]),
-                        ("int16", ["kernel-int16", "refine-float16", "scale-int16"])):
+                        ("int16", ["kernel-int16", "refine", "scale-int16"])):
         files = [cache.with_name(f"{cache.name}.{split}.{part}.npy")
                  for split in ("stream", "val", "test") for part in parts]
         print(f"{kind} seed rows: {sum(f.stat().st_size for f in files) / 1e9:.2f} GB "

@@ -134,14 +134,14 @@ def test_civ_and_seed_row_settings_reach_the_env_only_when_named(tiny_features):
     from wsl_gym.cli import _benchmark_settings, _env_settings
 
     parser = build_parser()
-    flags = ["--civ-rows", "int16", "--civ-proposals", "100", "--seed-rows", "int16"]
+    flags = ["--civ-rows", "int16", "--civ-proposals", "100", "--seed-rows", "float32"]
     train = parser.parse_args(["train", "--out", "m", *flags])
     bench = parser.parse_args(["benchmark", *flags])
     evaluate = parser.parse_args(["evaluate", "--policy", "m.zip", "--civ-proposals", "50"])
     assert _env_settings(train)["civ"] == {"rows": "int16", "proposals": 100}
-    assert _env_settings(train)["seed_rows"] == "int16"
+    assert _env_settings(train)["seed_rows"] == "float32"
     assert _benchmark_settings(bench) == {"civ": {"rows": "int16", "proposals": 100},
-                                          "seed_rows": "int16"}
+                                          "seed_rows": "float32"}
     assert _benchmark_settings(evaluate) == {"civ": {"proposals": 50}}
     assert "civ" not in _env_settings(parser.parse_args(["train", "--out", "m"]))
     env = gym.make("wsl_gym/StreamLabeling-v0", scenario=tiny_features[0].root,
@@ -149,7 +149,9 @@ def test_civ_and_seed_row_settings_reach_the_env_only_when_named(tiny_features):
     assert env.unwrapped.civ.config.rows == "int16"
     assert env.unwrapped.civ.config.proposals == 100
     env.reset(seed=0)
-    assert env.unwrapped._val._kernel.dtype == np.int16
+    assert env.unwrapped._val._kernel.dtype == np.float32  # the default is int16
+    assert gym.make("wsl_gym/StreamLabeling-v0", scenario=tiny_features[0].root
+                    ).unwrapped.config.seed_rows == "int16"
     with pytest.raises(SystemExit):
         parser.parse_args(["train", "--out", "m", "--civ-proposals", "0"])
 
@@ -173,7 +175,7 @@ def test_seed_figures_share_the_envs_caches(tiny_features, tmp_path):
     assert run["fit_seconds"] > 0
     again = load_assets(root, DetectorConfig(seed=1))
     assert again.fit_seconds is None  # loaded, not fitted
-    assert all(again.cache.with_name(f"{again.cache.name}.{s}.kernel.npy").exists()
+    assert all(again.cache.with_name(f"{again.cache.name}.{s}.kernel-int16.npy").exists()
                for s in ("stream", "val", "test"))
     loaded = load_scenario(root)
     direct = seed_detector(loaded, load_features(loaded), DetectorConfig(seed=1))

@@ -136,7 +136,7 @@ def test_a_full_disk_fails_a_seeds_rows_cleanly_and_they_come_back(tiny_features
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(os, "posix_fallocate", no_space)
-    with pytest.raises(CacheFullError, match=r"\.test\.kernel\.npy.*bytes needed.*"
+    with pytest.raises(CacheFullError, match=r"\.test\.kernel-int16\.npy.*bytes needed.*"
                        r"wsl-gym cache clear.*WSL_GYM_CACHE_GB"):
         assets.bank("test")
     monkeypatch.undo()
@@ -150,8 +150,8 @@ def test_a_full_disk_fails_a_seeds_rows_cleanly_and_they_come_back(tiny_features
 
 def test_int16_seed_rows_halve_the_kernel_files_and_score_within_their_rounding(
         tiny_features, tmp_path):
-    """``rows="int16"``: the kernel and refinement files at half the bytes beside the rows'
-    scales; boxes within a twentieth of a pixel; scores within
+    """``rows="int16"``: the kernel file at half the bytes beside its scales; boxes within
+    a twentieth of a pixel; scores within
     the rounding bound (half a step per entry times ``|beta|_1``) of the float32 rows'; a
     frame scored alone has the bits of its block; the files read back the same; a file of
     the other dtype under a name is an error naming the cache."""
@@ -159,14 +159,13 @@ def test_int16_seed_rows_halve_the_kernel_files_and_score_within_their_rounding(
     root = copytree(scenario.root, tmp_path / "tiny",
                     ignore=lambda _, names: [n for n in names if n.startswith("seed-")])
     assets = load_assets(root, DetectorConfig(seed=1))
-    exact, half = assets.bank("val"), assets.bank("val", rows="int16")
+    exact, half = assets.bank("val", rows="float32"), assets.bank("val", rows="int16")
     prefix = f"{assets.cache.name}.val"
     sizes = {p.name.removeprefix(prefix): p.stat().st_size
              for p in (root / "features").glob(f"{prefix}.*.npy")}
     assert set(sizes) == {".kernel.npy", ".refine.npy", ".kernel-int16.npy",
-                          ".refine-float16.npy", ".scale-int16.npy"}
-    half_files = sizes[".kernel-int16.npy"] + sizes[".refine-float16.npy"]
-    assert half_files < 0.51 * (sizes[".kernel.npy"] + sizes[".refine.npy"])
+                          ".scale-int16.npy"}  # the refinement features' file is shared
+    assert sizes[".kernel-int16.npy"] + sizes[".scale-int16.npy"] < 0.51 * sizes[".kernel.npy"]
     frames = np.arange(len(exact))
     beta = assets.seed._beta32
     S, S16 = exact.scores_block(frames, beta), half.scores_block(frames, beta)
@@ -175,17 +174,15 @@ def test_int16_seed_rows_halve_the_kernel_files_and_score_within_their_rounding(
     for i in (0, len(half) - 1):
         np.testing.assert_array_equal(half.frame_scores(i, beta), S16[i, :half.counts[i]])
         np.testing.assert_allclose(half.kernel(i), exact.kernel(i), atol=2e-5)
-        np.testing.assert_allclose(half.refine_features(i), exact.refine_features(i),
-                                   rtol=1e-3, atol=1e-4)
     np.testing.assert_allclose(assets.seed.predict(half, 0).boxes,
                                assets.seed.predict(exact, 0).boxes, atol=0.05)
     assert abs(assets.seed.evaluate(half).map - assets.seed.evaluate(exact).map) < 0.01
     reopened = load_assets(root, DetectorConfig(seed=1)).bank("val", rows="int16")
     np.testing.assert_array_equal(reopened.scores_block(frames, beta), S16)
-    (root / "features" / f"{prefix}.refine-float16.npy").unlink()  # one file of it gone
+    (root / "features" / f"{prefix}.scale-int16.npy").unlink()  # one file of it gone
     rebuilt = load_assets(root, DetectorConfig(seed=1)).bank("val", rows="int16")
     np.testing.assert_array_equal(rebuilt.scores_block(frames, beta), S16)
-    assert (root / "features" / f"{prefix}.refine-float16.npy").exists()
+    assert (root / "features" / f"{prefix}.scale-int16.npy").exists()
     wrong = root / "features" / f"{prefix}.kernel-int16.npy"
     np.save(wrong, np.zeros((1, 2, 3), np.float32))
     with pytest.raises(ValueError, match=f"{prefix}.*delete it"):

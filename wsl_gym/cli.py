@@ -399,8 +399,8 @@ def _add_rows_arguments(p: argparse.ArgumentParser) -> None:
                    "the images; default: all, exact; docs/civ.md)")
     p.add_argument("--seed-rows", default=None, choices=["float32", "int16"],
                    help="how the seed's kernel rows of the stream, val and test splits are "
-                   "kept: float32 (the default) or int16 (half the seed cache; "
-                   "docs/caches.md)")
+                   "kept: int16 (the default: one scale per row, 60%% of float32's bytes) "
+                   "or float32 (docs/caches.md)")
 
 
 def _add_engine_arguments(p: argparse.ArgumentParser) -> None:

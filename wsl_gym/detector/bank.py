@@ -267,9 +267,10 @@ class FrameBank:
     (shared) host memory. ``rows``: how the kernel rows are kept, ``"float32"`` (the
     default) or ``"int16"`` (each row quantised with a scale of its own,
     :func:`~wsl_gym.detector.rows.quantise_rows`, and multiplied as it is:
-    :func:`~wsl_gym.detector.rows.quantised_matmul`; the refinement features float16): half
-    the bytes, in memory and in ``<cache>.kernel-int16.npy``, ``.refine-float16.npy`` and
-    ``.scale-int16.npy``.
+    :func:`~wsl_gym.detector.rows.quantised_matmul`): half the rows' bytes, in memory and
+    in ``<cache>.kernel-int16.npy`` beside ``<cache>.scale-int16.npy`` (the refinement
+    features stay float32: float16 ones, converted at each prediction, cost a third of the
+    query-only env's speed).
     """
 
     def __init__(self, features, frames: tuple[Frame, ...] | list[Frame], basis: FeatureBasis,
@@ -310,14 +311,13 @@ class FrameBank:
         return stack_records(frame_annotations(self.frames), "annotations", "difficult")
 
     def _layout(self) -> list[tuple[tuple[int, ...], type]]:
-        """Shapes and dtypes of the kernel rows, the refinement features (float16 beside
-        int16 rows) and, for int16 rows, the rows' scales."""
+        """Shapes and dtypes of the kernel rows, the refinement features and, for int16
+        rows, the rows' scales."""
         n, p = self.features.boxes.shape[:2]
-        int16 = self.rows == "int16"
         layout = [((n, p, self.basis.n_centers), np.dtype(self.rows)),
                   ((n, p, self.basis.refine_dims(self.features.roi_features.shape[2])),
-                   np.dtype(np.float16 if int16 else np.float32))]
-        return layout + ([((n, p), np.dtype(np.float32))] if int16 else [])
+                   np.dtype(np.float32))]
+        return layout + ([((n, p), np.dtype(np.float32))] if self.rows == "int16" else [])
 
     @staticmethod
     def _arrays(arrays: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -326,8 +326,8 @@ class FrameBank:
 
     def _cache_paths(self) -> tuple[Path, ...]:
         """The files of :meth:`_layout`'s arrays; the first (kernel rows) marks the cache."""
-        parts = (["kernel", "refine"] if self.rows == "float32"
-                 else ["kernel-int16", "refine-float16", "scale-int16"])
+        parts = (["kernel", "refine"] if self.rows == "float32"  # the same refine file
+                 else ["kernel-int16", "refine", "scale-int16"])
         return tuple(self.cache.with_name(f"{self.cache.name}.{part}.npy") for part in parts)
 
     def _open_cache(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
@@ -455,8 +455,7 @@ class FrameBank:
                 ).cpu().numpy()
 
     def refine_block(self, frames: np.ndarray) -> np.ndarray:
-        """Refinement features ``(F, P, r)`` of ``frames`` (a view when consecutive; float16
-        in a bank of int16 rows)."""
+        """Refinement features ``(F, P, r)`` of ``frames`` (a view when consecutive)."""
         return self._block(self._refine, frames)
 
     def _block(self, array: np.ndarray, frames: np.ndarray) -> np.ndarray:
@@ -478,7 +477,7 @@ class FrameBank:
         """Refinement features ``(P_i, r)`` float32 of frame ``i``'s proposals."""
         i = self._check_index(i)
         self._fill(np.array([i]))
-        return self._refine[i, :int(self.counts[i])].astype(np.float32, copy=False)
+        return self._refine[i, :int(self.counts[i])]
 
     def proposals(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Frame ``i``'s proposal boxes ``(P_i, 4)`` and raw features ``(P_i, D)``."""

@@ -503,12 +503,10 @@ class OnlineDetector:
                else np.broadcast_to(np.arange(P * k), (F, n)))
         scores = np.take_along_axis(flat, top, axis=1).astype(np.float64)
         rois, labels = np.divmod(top, k)
-        R = bank.refine_block(frames).reshape(F * P, -1)
+        R = bank.refine_block(frames)
         B = bank.features.boxes[frames[:, None], rois].reshape(F * n, 4).astype(np.float64)
-        rows = (rois + P * np.arange(F)[:, None]).reshape(-1)
-        if R.dtype != np.float32:  # float16 features: those of the candidates, in float32
-            R, rows = R[rows].astype(np.float32), np.arange(len(rows))
-        refined = self.refiner_.apply(R, B, labels.reshape(-1), rows)
+        refined = self.refiner_.apply(R.reshape(F * P, -1), B, labels.reshape(-1),
+                                      (rois + P * np.arange(F)[:, None]).reshape(-1))
         refined = refined.reshape(F, n, 4)
         upper = bank.sizes[frames] - 1
         refined = np.clip(refined, 0.0, np.concatenate([upper, upper], 1)[:, None, :])

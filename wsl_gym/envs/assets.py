@@ -43,10 +43,15 @@ from wsl_gym.detector.online import MODEL_VERSION, DetectorConfig, OnlineDetecto
 from wsl_gym.detector.protocol import seed_detector
 from wsl_gym.features.cache import SplitFeatures, load_features, prepare_features
 
-__all__ = ["Assets", "home", "load_assets", "prune_seed_caches", "resolve_scenario",
+__all__ = ["SEED_ROWS", "Assets", "home", "load_assets", "prune_seed_caches", "resolve_scenario",
            "seed_cache_budget", "seed_cache_bytes"]
 
 SEED_CACHE_BUDGET = "WSL_GYM_SEED_CACHE_GB"
+
+SEED_ROWS = "int16"
+"""How a seed's kernel rows are kept by default (:class:`~wsl_gym.detector.bank.FrameBank`'s
+``rows``): int16 with one scale per row, 60% of float32's bytes; the mAP, Table I and the
+env's speed as with float32 rows (docs/caches.md, "Seed rows in int16")."""
 
 
 def home() -> Path:
@@ -80,7 +85,7 @@ class Assets:
     cache: Path
     fit_seconds: float | None = None
 
-    def bank(self, split: str, device: str = "cpu", rows: str = "float32") -> FrameBank:
+    def bank(self, split: str, device: str = "cpu", rows: str = SEED_ROWS) -> FrameBank:
         """The seed's :class:`~wsl_gym.detector.bank.FrameBank` of ``split``, its kernel
         rows (``rows``: float32 or int16) computed once per seed (on ``device``) and
         memory-mapped from ``<cache>.<split>.*.npy``."""

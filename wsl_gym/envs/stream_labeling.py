@@ -17,7 +17,7 @@ from wsl_gym.data.boxes import box_iou
 from wsl_gym.data.images import read_image
 from wsl_gym.detector.bank import BANK_ROWS, Detections
 from wsl_gym.detector.online import DETECTION_THRESHOLD, DetectorConfig
-from wsl_gym.envs.assets import load_assets
+from wsl_gym.envs.assets import SEED_ROWS, load_assets
 from wsl_gym.metrics.errors import stacked_top_detection_errors
 from wsl_gym.metrics.voc import StackedBoxes, evaluate_stacked
 from wsl_gym.scoring.civ import CIVConfig, CrossImageValidator
@@ -70,9 +70,9 @@ class StreamLabelingConfig:
     them again; the whole CIV cache stays within what the scenario's seed caches leave of
     ``WSL_GYM_CACHE_GB`` (10), at most ``WSL_GYM_CIV_CACHE_GB`` (8), the least recently
     used images out (:mod:`wsl_gym.scoring.civ_store`). ``seed_rows``: how the seed's
-    kernel rows of the stream, val and test splits are kept, ``"float32"`` (the default) or
-    ``"int16"`` (one scale per row: half the seed cache's bytes; val and test mAP move by
-    up to 4e-4 on ``large-shift``, docs/caches.md). ``device``: where
+    kernel rows of the stream, val and test splits are kept, ``"int16"`` (the default: one
+    scale per row, 60% of the seed cache's bytes; val and test mAP within 2.1e-4 of
+    ``"float32"`` on ``large-shift``, docs/caches.md) or ``"float32"``. ``device``: where
     CIV's feature extractor, the kernel rows and the detector's products over many frames
     run (``"cpu"``, or ``"cuda"`` where torch has a GPU; results move in the last bits
     across devices). ``observation``: ``"v0"`` (11 entries), ``"v1"`` (those and 7 of
@@ -95,7 +95,7 @@ class StreamLabelingConfig:
     allow_pseudo_label: bool = True
     report_test: bool = True
     civ_rows_on_disk: bool = True
-    seed_rows: Literal["float32", "int16"] = "float32"
+    seed_rows: Literal["float32", "int16"] = SEED_ROWS
     device: str = "cpu"
     observation: Literal["v0", "v1", "v2"] = "v0"
     detector: DetectorConfig = field(default_factory=DetectorConfig)
