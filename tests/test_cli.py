@@ -182,3 +182,16 @@ def test_seed_figures_share_the_envs_caches(tiny_features, tmp_path):
     test = direct.bank(load_features(loaded)["test"], loaded.test)
     assert run["seed_map_test"] == pytest.approx(direct.evaluate(test).map, abs=1e-9)
     assert again.seed.evaluate(again.bank("test")).map == run["seed_map_test"]
+
+
+def test_a_reader_that_leaves_the_pipe_stops_the_command_quietly(monkeypatch, capsys):
+    """`wsl-gym cache list | head`: stdout closed under the command is exit 141 and no
+    error message, not a traceback or "error: Broken pipe"."""
+    import wsl_gym.cli as cli
+
+    def closed(args):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(cli, "_cmd_cache_list", closed)  # main builds its parser after this
+    assert cli.main(["cache", "list"]) == 141
+    assert capsys.readouterr().err == ""
