@@ -29,6 +29,7 @@ import torch
 from episodes import random_episode
 
 import wsl_gym
+from wsl_gym.envs.assets import SEED_ROWS
 
 
 def run(env: gym.Env, policy: str, seed: int) -> tuple[int, float]:
@@ -61,8 +62,9 @@ def main() -> None:
                         help="CIVConfig.rows (default: the env's, float32)")
     parser.add_argument("--civ-proposals", type=int, default=None,
                         help="CIVConfig.proposals (default: the env's, all RoIs)")
-    parser.add_argument("--seed-rows", default="float32", choices=["float32", "int16", "both"],
-                        help="the env's seed_rows; both: float32 and int16 envs, alternating")
+    parser.add_argument("--seed-rows", default=SEED_ROWS, choices=["float32", "int16", "both"],
+                        help=f"the env's seed_rows (default {SEED_ROWS}); both: float32 and "
+                        "int16 envs, alternating")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     civ = {**({} if args.civ_rows is None else {"rows": args.civ_rows}),
