@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from reference import civ_reference
 
-from wsl_gym._io import Claim
+from wsl_gym._io import Claim, InUse
 from wsl_gym.data.boxes import box_iou
 from wsl_gym.detector import DetectorConfig, MinibootstrapConfig
 from wsl_gym.detector.bank import Detections
@@ -474,6 +474,9 @@ def test_the_civ_bound_is_what_the_seed_caches_leave_of_the_one_bound(setting, t
     (features / "stream.roi_features.npy").write_bytes(b"x" * 5000)  # prepared: not a seed
     monkeypatch.setenv("WSL_GYM_CACHE_GB", "0.00001")  # 10 kB in all
     monkeypatch.setenv("WSL_GYM_CIV_CACHE_GB", "0.000008")
+    idle = CrossImageValidator(extractor, scenario.labeled, CIVConfig(), features / "civ")
+    assert idle.bound == 8000  # an idle seed is the evictor's, not a share of the bound
+    in_use = InUse.hold(features / "seed-detector-0123456789abcdef.inuse")  # as a live env
     civ = CrossImageValidator(extractor, scenario.labeled, CIVConfig(), features / "civ")
     assert civ.bound == 10_000 - 4000
     monkeypatch.setenv("WSL_GYM_CIV_CACHE_GB", "0.000002")  # its own bound is lower
@@ -482,3 +485,4 @@ def test_the_civ_bound_is_what_the_seed_caches_leave_of_the_one_bound(setting, t
     monkeypatch.setenv("WSL_GYM_CACHE_GB", "0.000003")  # the seeds take it all
     assert CrossImageValidator(extractor, scenario.labeled, CIVConfig(),
                                features / "civ").bound == 0
+    in_use.release()

@@ -29,7 +29,7 @@ from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
-from wsl_gym._io import file_lock, unused
+from wsl_gym._io import InUse, file_lock, unused
 
 __all__ = ["CACHE_BUDGET", "CacheEntry", "cache_budget", "clear", "enforce", "evict",
            "format_size", "gigabytes", "scan", "scan_features", "seed_bytes"]
@@ -97,11 +97,22 @@ def gigabytes(variable: str, default: str) -> int:
     return int(gb * 1e9)
 
 
-def seed_bytes(features: Path) -> int:
+def seed_bytes(features: Path, in_use: bool = False) -> int:
     """Bytes of the seed caches (detectors and their kernel rows) in the scenario folder
     ``features/`` (0 when there is none); unlike :func:`scan_features`, CIV's files are
-    not looked at."""
-    return sum(entry.size for entry in _seed_entries(features)) if features.is_dir() else 0
+    not looked at. ``in_use``: only those a running process (this one included) holds or
+    writes; the others are the least recently used an eviction frees first."""
+    entries = _seed_entries(features) if features.is_dir() else []
+    return sum(entry.size for entry in entries if not in_use or _held(entry))
+
+
+def _held(entry: CacheEntry) -> bool:
+    """Whether a process, this one included, holds or writes ``entry`` (one of its locks)."""
+    mine = {path.resolve() for path in InUse._held}
+    if any(lock.resolve() in mine for lock in entry.locks):
+        return True
+    with ExitStack() as stack:
+        return not all(stack.enter_context(unused(lock)) for lock in entry.locks)
 
 
 def format_size(size: float) -> str:

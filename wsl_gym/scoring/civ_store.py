@@ -118,12 +118,14 @@ def _mix(z: np.uint64) -> np.uint64:  # pragma: no cover
 def civ_bound(cache_dir: Path | None) -> int:
     """The disk bound of the scenario's CIV cache in ``cache_dir``
     (``SCENARIO/features/civ``): ``WSL_GYM_CIV_CACHE_GB`` (8) at most, and no more than
-    what the scenario's seed caches leave of the bound on all its regenerable caches,
-    ``WSL_GYM_CACHE_GB`` (10; :mod:`wsl_gym.cache`), as they are when CIV opens it."""
+    what the scenario's seed caches in use (by this process or another) leave of the bound
+    on all its regenerable caches, ``WSL_GYM_CACHE_GB`` (10; :mod:`wsl_gym.cache`), as
+    they are when CIV opens it. Idle seeds (a benchmark's earlier trials) do not count:
+    the next eviction frees them first, being the least recently used."""
     own = _bound_bytes()
     if cache_dir is None:
         return own
-    return max(0, min(own, cache_budget() - seed_bytes(Path(cache_dir).parent)))
+    return max(0, min(own, cache_budget() - seed_bytes(Path(cache_dir).parent, in_use=True)))
 
 
 def _bound_bytes() -> int:
