@@ -264,6 +264,12 @@ class InUse:
             os.close(self._fd)
 
     @classmethod
+    def holds(cls, path: str | Path) -> bool:
+        """Whether this process holds ``path`` (the same file however the path is spelt)."""
+        target = Path(path).resolve()
+        return any(held.resolve() == target for held in cls._held)
+
+    @classmethod
     def _renew_in_child(cls) -> None:
         """After ``fork``: replace each inherited descriptor (whose lock the parent shares)
         by one of this process's own."""

@@ -108,8 +108,7 @@ def seed_bytes(features: Path, in_use: bool = False) -> int:
 
 def _held(entry: CacheEntry) -> bool:
     """Whether a process, this one included, holds or writes ``entry`` (one of its locks)."""
-    mine = {path.resolve() for path in InUse._held}
-    if any(lock.resolve() in mine for lock in entry.locks):
+    if any(InUse.holds(lock) for lock in entry.locks):
         return True
     with ExitStack() as stack:
         return not all(stack.enter_context(unused(lock)) for lock in entry.locks)

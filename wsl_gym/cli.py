@@ -413,8 +413,8 @@ def _add_engine_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _benchmark_settings(args: argparse.Namespace) -> dict:
-    """The env settings of ``--window`` (none for the whole stream) and
-    ``--civ-rows-on-disk``."""
+    """The env settings of ``--window`` (none for the whole stream) and the rows flags
+    (:func:`_rows_settings`)."""
     return {**({} if args.window is None else {"window": args.window}),
             **_rows_settings(args)}
 

@@ -43,7 +43,7 @@ def rows_matmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     A = np.ascontiguousarray(A)
     if A.dtype not in (np.float32, np.float64):
         raise TypeError(f"rows_matmul takes float32 or float64 rows (found {A.dtype})")
-    return _by_rows(A, B, A.dtype, lambda B_t, out, lo, hi: _rows_product(A, B_t, out, lo, hi))
+    return _by_rows(A, np.ones(len(A), dtype=A.dtype), B, A.dtype)
 
 
 def quantise_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -65,15 +65,14 @@ def quantised_matmul(Q: np.ndarray, scale: np.ndarray, B: np.ndarray) -> np.ndar
     if Q.dtype != np.int16 or scale.shape != Q.shape[:1]:
         raise TypeError(f"quantised_matmul takes int16 rows (n, d) and one scale per row "
                         f"(found {Q.dtype} {Q.shape} and scale {scale.shape})")
-    scale = np.ascontiguousarray(scale, dtype=np.float32)
-    return _by_rows(Q, np.asarray(B, dtype=np.float32), np.float32,
-                    lambda B_t, out, lo, hi: _quantised_product(Q, scale, B_t, out, lo, hi))
+    return _by_rows(Q, np.ascontiguousarray(scale, dtype=np.float32),
+                    np.asarray(B, dtype=np.float32), np.float32)
 
 
-def _by_rows(A: np.ndarray, B: np.ndarray, dtype, product) -> np.ndarray:
-    """``A @ B`` by ``product(B_t, out, lo, hi)`` (a compiled loop filling ``out[lo:hi]``)
-    over contiguous row ranges, one per torch thread; ``B`` transposed and padded with zero
-    columns to a multiple of :data:`COLUMNS`."""
+def _by_rows(A: np.ndarray, scale: np.ndarray, B: np.ndarray, dtype) -> np.ndarray:
+    """``(scale[:, None] * A) @ B`` in ``dtype`` by :func:`_rows_product` over contiguous
+    row ranges, one per torch thread; ``B`` transposed and padded with zero columns to a
+    multiple of :data:`COLUMNS`."""
     if A.ndim != 2 or B.ndim != 2 or A.shape[1] != B.shape[0]:
         raise ValueError(f"a rows product needs A: (n, d) and B: (d, k) (found {A.shape} "
                          f"and {B.shape})")
@@ -82,18 +81,19 @@ def _by_rows(A: np.ndarray, B: np.ndarray, dtype, product) -> np.ndarray:
     B_t = np.zeros((padded, B.shape[0]), dtype=dtype)
     B_t[:k] = B.T
     out = np.empty((n, padded), dtype=dtype)
-    over_ranges(lambda lo, hi: product(B_t, out, lo, hi), n, THREADED_ROWS)
+    over_ranges(lambda lo, hi: _rows_product(A, scale, B_t, out, lo, hi), n, THREADED_ROWS)
     return out if padded == k else np.ascontiguousarray(out[:, :k])
 
 
 @numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
-def _rows_product(A: np.ndarray, B_t: np.ndarray, out: np.ndarray, lo: int, hi: int
-                  ) -> None:  # pragma: no cover
-    """``out[lo:hi] = A[lo:hi] @ B_t.T``, four rows (the last ones repeated to fill the
-    four) by three columns per pass over the rows; each row's sums run the same
-    instructions whichever rows it is grouped with."""
+def _rows_product(A: np.ndarray, scale: np.ndarray, B_t: np.ndarray, out: np.ndarray,
+                  lo: int, hi: int) -> None:  # pragma: no cover
+    """``out[lo:hi] = (scale[:, None] * A)[lo:hi] @ B_t.T``, summed in ``out``'s dtype
+    (int16 rows are read as float32; a scale of 1 leaves float rows' sums as they are),
+    four rows (the last ones repeated to fill the four) by three columns per pass over the
+    rows; each row's sums run the same instructions whichever rows it is grouped with."""
     d = A.shape[1]
-    zero = np.zeros(1, dtype=A.dtype)[0]
+    zero = np.zeros(1, dtype=out.dtype)[0]
     for i in range(lo, hi, 4):
         i1, i2, i3 = min(i + 1, hi - 1), min(i + 2, hi - 1), min(i + 3, hi - 1)
         for c in range(0, B_t.shape[0], 3):
@@ -116,43 +116,9 @@ def _rows_product(A: np.ndarray, B_t: np.ndarray, out: np.ndarray, lo: int, hi: 
                 s30 += a * b0
                 s31 += a * b1
                 s32 += a * b2
-            out[i, c], out[i, c + 1], out[i, c + 2] = s00, s01, s02
-            out[i1, c], out[i1, c + 1], out[i1, c + 2] = s10, s11, s12
-            out[i2, c], out[i2, c + 1], out[i2, c + 2] = s20, s21, s22
-            out[i3, c], out[i3, c + 1], out[i3, c + 2] = s30, s31, s32
-
-
-@numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
-def _quantised_product(Q: np.ndarray, scale: np.ndarray, B_t: np.ndarray, out: np.ndarray,
-                       lo: int, hi: int) -> None:  # pragma: no cover
-    """:func:`_rows_product` of int16 rows, each converted to float32 as it is read and its
-    sums times its row's scale."""
-    d = Q.shape[1]
-    zero = np.float32(0.0)
-    for i in range(lo, hi, 4):
-        i1, i2, i3 = min(i + 1, hi - 1), min(i + 2, hi - 1), min(i + 3, hi - 1)
-        for c in range(0, B_t.shape[0], 3):
-            s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = s30 = s31 = s32 = zero
-            for j in range(d):
-                b0, b1, b2 = B_t[c, j], B_t[c + 1, j], B_t[c + 2, j]
-                a = np.float32(Q[i, j])
-                s00 += a * b0
-                s01 += a * b1
-                s02 += a * b2
-                a = np.float32(Q[i1, j])
-                s10 += a * b0
-                s11 += a * b1
-                s12 += a * b2
-                a = np.float32(Q[i2, j])
-                s20 += a * b0
-                s21 += a * b1
-                s22 += a * b2
-                a = np.float32(Q[i3, j])
-                s30 += a * b0
-                s31 += a * b1
-                s32 += a * b2
             a0, a1, a2, a3 = scale[i], scale[i1], scale[i2], scale[i3]
             out[i, c], out[i, c + 1], out[i, c + 2] = s00 * a0, s01 * a0, s02 * a0
             out[i1, c], out[i1, c + 1], out[i1, c + 2] = s10 * a1, s11 * a1, s12 * a1
             out[i2, c], out[i2, c + 1], out[i2, c + 2] = s20 * a2, s21 * a2, s22 * a2
             out[i3, c], out[i3, c + 1], out[i3, c + 2] = s30 * a3, s31 * a3, s32 * a3
+
