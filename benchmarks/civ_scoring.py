@@ -60,7 +60,7 @@ def main() -> None:
     stream = assets.bank("stream")
     config = CIVConfig(threshold=DETECTION_THRESHOLD)
     civ = CrossImageValidator(FeatureExtractor(), assets.scenario.labeled, config,
-                              root / "features" / "civ")
+                              root / "features" / "civ", root=root)
     civ.memory_bytes = 0  # every image from disk: both ways score the same features
     later = assets.seed.copy()
     for i in range(args.queries):

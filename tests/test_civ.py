@@ -9,6 +9,7 @@ import shutil
 import threading
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -106,6 +107,37 @@ def test_same_seed_same_result_with_and_without_the_cache(setting, tmp_path):
                                           ).plan(1, frame, dets)
     assert checked.tolist() == [0] and len(trials) == 5
     assert {f"{t.key}.npys" for t in trials} == {p.name for p in tmp_path.iterdir()}
+
+
+def test_keys_name_images_from_the_scenario_folder_however_it_is_reached(
+        setting, tmp_path, monkeypatch):
+    """The scenario reached by a relative path, a symlink or from a moved copy names the
+    same stitched images: its CIV cache serves it (keys once held the paths as spelled)."""
+    scenario, _, det, extractor = setting
+    root = scenario.root
+    frame = scenario.stream[1]
+    dets = _one(frame.boxes[0], frame.labels[0])
+
+    def keys(labeled, frame, **kwargs):
+        civ = CrossImageValidator(extractor, labeled, CIVConfig(seed=4), **kwargs)
+        return [t.key for t in civ.plan(1, frame, dets)[1]]
+
+    def under(base, f):
+        return replace(f, image_path=base / f.image_path.relative_to(root))
+
+    expected = keys(scenario.labeled, frame, root=root)
+    (tmp_path / "link").symlink_to(root)
+    moved = tmp_path / "moved"
+    shutil.copytree(root / "JPEGImages", moved / "JPEGImages")
+    monkeypatch.chdir(root.parent)
+    relative = Path(root.name)
+    for base, named in ((tmp_path / "link", tmp_path / "link"), (moved, moved),
+                        (relative, relative)):
+        labeled = [under(base, f) for f in scenario.labeled]
+        assert keys(labeled, under(base, frame), root=named) == expected
+    # without a root, the resolved absolute paths: a relative spelling is the same image
+    assert keys([under(relative, f) for f in scenario.labeled],
+                under(relative, frame)) == keys(scenario.labeled, frame)
 
 
 @pytest.mark.parametrize("kind", ["float32", "int16"])

@@ -329,7 +329,8 @@ class StreamLabelingEnv(gym.Env):
             self._made["civ"] = CrossImageValidator(
                 FeatureExtractor(device=self.config.device), self.scenario.labeled,
                 replace(self.config.civ, threshold=self.config.score_threshold),
-                self.scenario.root / "features" / "civ", self.config.civ_rows_on_disk)
+                self.scenario.root / "features" / "civ", self.config.civ_rows_on_disk,
+                root=self.scenario.root)
         return self._made["civ"]
 
     # --- episode ----------------------------------------------------------------------

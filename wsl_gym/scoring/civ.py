@@ -15,7 +15,9 @@ a weak model can have dozens above a low threshold, each costing 5 extractions.
 
 The stitched image depends only on (source frame, pasted pixel box, target image,
 position, size), never on the model, so its RoI boxes and features are cached on disk
-under ``cache_dir`` (when given), and their kernel rows against the seed's Nyström centres
+under ``cache_dir`` (when given; its keys name the images by their paths relative to
+``root``, the scenario's folder, so the cache serves the scenario however its path is
+spelled and wherever it moves), and their kernel rows against the seed's Nyström centres
 (which every copy and update of that seed keeps) in memory: with the cache warm, a trial
 costs one product with the current model's coefficients. With ``rows_on_disk`` those rows
 are also kept on disk, under ``cache_dir/rows-<basis fingerprint>/`` (~1.5 MB an image at
@@ -265,15 +267,19 @@ class CrossImageValidator:
 
     ``extractor`` is the :class:`~wsl_gym.features.extractor.FeatureExtractor` whose cached
     features the detector was trained on; the stitched images' kernel rows are computed on
-    its ``device``. ``validate(detector, frame_index, frame,
+    its ``device``. ``root``: the folder the images' paths are named from in the cache's
+    keys (default: their resolved absolute paths). ``validate(detector, frame_index, frame,
     detections)`` returns a :class:`CIVResult`. ``trials`` and ``extractions`` count the
     trials scored and the stitched images extracted for them so far (the others came from
     the caches).
     """
 
     def __init__(self, extractor, labeled: Sequence[Frame], config: CIVConfig | None = None,
-                 cache_dir: str | Path | None = None, rows_on_disk: bool = False) -> None:
+                 cache_dir: str | Path | None = None, rows_on_disk: bool = False,
+                 root: str | Path | None = None) -> None:
         self.extractor = extractor
+        self.root = None if root is None else Path(root).resolve()
+        self._names: dict[Path, str] = {}
         self.labeled = tuple(labeled)
         self.config = config or CIVConfig()
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
@@ -299,6 +305,16 @@ class CrossImageValidator:
             self._targets_of[c] = [t for t in self.labeled if c not in t.labels]
         return self._targets_of[c]
 
+    def _name(self, path: Path) -> str:
+        """How a key names the image at ``path``: relative to ``root`` when it lies there,
+        else its resolved absolute path."""
+        if path not in self._names:
+            resolved = Path(path).resolve()
+            inside = self.root is not None and resolved.is_relative_to(self.root)
+            self._names[path] = (resolved.relative_to(self.root).as_posix() if inside
+                                 else str(resolved))
+        return self._names[path]
+
     def _image(self, path: Path) -> np.ndarray:
         if path not in self._images:
             self._images[path] = read_image(path)
@@ -312,8 +328,8 @@ class CrossImageValidator:
         x2, y2 = min(x2, frame.width - 1), min(y2, frame.height - 1)
         pasted = paste_box((target.height, target.width), (y2 - y1 + 1, x2 - x1 + 1), rng,
                            self.config.min_size, self.config.max_size)
-        image = (str(frame.image_path), (x1, y1, x2, y2), str(target.image_path),
-                 pasted.tolist())
+        image = (self._name(frame.image_path), (x1, y1, x2, y2),
+                 self._name(target.image_path), pasted.tolist())
         if self.config.proposals is not None:  # its own files: fewer RoIs than the exact path's
             image += (self.config.proposals,)
         key = hashlib.sha256(repr(image).encode()).hexdigest()[:32]
