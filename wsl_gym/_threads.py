@@ -9,15 +9,19 @@ products run faster alone, 0.14 ms). :func:`single_threaded_numpy_blas` is calle
 ``threadpoolctl`` afterwards.
 
 The compiled loops (numba, ``nogil``) of the large per-row work (class scores, box
-refinement, NMS of many frames) run over contiguous ranges in plain threads started for
-the call (:func:`over_ranges`): no pool outlives it, so nothing is lost at a fork, and
-each row's result does not depend on the range it fell in.
+refinement, NMS of many frames) run over contiguous ranges (:func:`over_ranges`) on
+threads kept for the process: starting a thread per call cost ~6% of a warm full-action
+env step, which makes several such calls. A forked child drops its parent's threads (they
+do not exist there) and starts its own on its first call. Each row's result does not
+depend on the range it fell in.
 """
 
 from __future__ import annotations
 
+import os
 import threading
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
 
 import numpy as np
@@ -28,6 +32,29 @@ __all__ = ["over_ranges", "single_threaded_numpy_blas"]
 
 T = TypeVar("T")
 _ranges = threading.local()
+_pool: ThreadPoolExecutor | None = None
+_pool_size = 0
+_pool_lock = threading.Lock()
+
+
+def _workers(n: int) -> ThreadPoolExecutor:
+    """The process's threads for ranges, at least ``n`` of them (more made when asked)."""
+    global _pool, _pool_size
+    with _pool_lock:
+        if _pool is None or _pool_size < n:
+            if _pool is not None:
+                _pool.shutdown(wait=False)
+            _pool, _pool_size = ThreadPoolExecutor(n, thread_name_prefix="wsl-gym-ranges"), n
+        return _pool
+
+
+def _forget_workers() -> None:
+    """In a forked child: the parent's threads are not there, so make new ones."""
+    global _pool, _pool_size, _pool_lock
+    _pool, _pool_size, _pool_lock = None, 0, threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_workers)
 
 
 def single_threaded_numpy_blas() -> None:
@@ -56,12 +83,11 @@ def over_ranges(fn: Callable[[int, int], T], n: int, min_rows: int) -> list[T]:
         finally:
             _ranges.inside = False
 
-    workers = [threading.Thread(target=run, args=(k,)) for k in range(1, parts)]
-    for w in workers:
-        w.start()
+    pool = _workers(parts - 1)
+    futures = [pool.submit(run, k) for k in range(1, parts)]
     run(0)
-    for w in workers:
-        w.join()
+    for f in futures:
+        f.result()
     if errors:
         raise errors[0]
     return results

@@ -471,7 +471,7 @@ class FrameBank:
         n = int(self.counts[i])
         if self._scale is None:
             return self._kernel[i, :n]
-        return self._kernel[i, :n].astype(np.float32) * self._scale[i, :n, None]
+        return np.multiply(self._kernel[i, :n], self._scale[i, :n, None], dtype=np.float32)
 
     def refine_features(self, i: int) -> np.ndarray:
         """Refinement features ``(P_i, r)`` float32 of frame ``i``'s proposals."""
@@ -509,14 +509,18 @@ class FrameBank:
         sel = np.flatnonzero(detections.scores >= threshold)
         rois = detections.rois[sel]
         _, X = self.proposals(i)
+        K = self.kernel(i)
         return self._examples(i, detections.boxes[sel], detections.labels[sel], X[rois],
-                              np.zeros(len(sel), dtype=bool),
-                              positive_kernel=self.kernel(i)[rois])
+                              np.zeros(len(sel), dtype=bool), positive_kernel=K[rois],
+                              roi_kernel=K)
 
     def _examples(self, i: int, boxes: np.ndarray, labels: np.ndarray, positives: np.ndarray,
-                  ignore: np.ndarray, positive_kernel: np.ndarray) -> FrameExamples:
+                  ignore: np.ndarray, positive_kernel: np.ndarray,
+                  roi_kernel: np.ndarray | None = None) -> FrameExamples:
+        """Frame ``i``'s examples; ``roi_kernel``: its :meth:`kernel` rows, when the caller
+        already has them."""
         roi_boxes, X = self.proposals(i)
         ex = frame_examples(roi_boxes, X, boxes, labels, positives, ignore,
                             self.negative_iou, self.refine_min_iou)
         return replace(ex, basis=self.basis, positive_kernel=positive_kernel,
-                       roi_kernel=self.kernel(i))
+                       roi_kernel=self.kernel(i) if roi_kernel is None else roi_kernel)

@@ -42,7 +42,7 @@ from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import partial
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import cv2
 import numpy as np
@@ -306,14 +306,15 @@ class CrossImageValidator:
         return self._targets_of[c]
 
     def _name(self, path: Path) -> str:
-        """How a key names the image at ``path``: relative to ``root`` when it lies there,
-        else its resolved absolute path."""
-        if path not in self._names:
-            resolved = Path(path).resolve()
+        """How a key names the image at ``path``: its folder (resolved once) relative to
+        ``root`` when it lies there, else its resolved absolute folder, and its name."""
+        folder = Path(path).parent
+        if folder not in self._names:
+            resolved = folder.resolve()
             inside = self.root is not None and resolved.is_relative_to(self.root)
-            self._names[path] = (resolved.relative_to(self.root).as_posix() if inside
-                                 else str(resolved))
-        return self._names[path]
+            self._names[folder] = (resolved.relative_to(self.root).as_posix() if inside
+                                   else resolved.as_posix())
+        return PurePosixPath(self._names[folder], Path(path).name).as_posix()
 
     def _image(self, path: Path) -> np.ndarray:
         if path not in self._images:
