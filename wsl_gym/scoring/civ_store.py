@@ -224,9 +224,8 @@ class RowsStore:
                           offset=FILE_HEADER + start * self.slot_bytes + _KEY,
                           strides=(self.slot_bytes,))
         seqs = self._header_view(np.uint64, _SEQ)[start:]
-        for k, (key, seq) in enumerate(zip(keys.tolist(), seqs.tolist(), strict=True)):
-            if key and seq % 2 == 0:
-                self._index[key] = start + k
+        whole = np.flatnonzero((seqs % 2 == 0) & (keys != b""))  # written, not being written
+        self._index.update(zip(keys[whole].tolist(), (whole + start).tolist(), strict=True))
 
     def _header_view(self, dtype, offset: int) -> np.ndarray:
         return np.ndarray((self._slots,), dtype=dtype, buffer=self._mm,
@@ -314,12 +313,13 @@ class RowsStore:
             slot = self._index.get(k)
             if slot is not None and self._intact(slot):
                 return
-            used = set(self._index.values()) - {slot}
-            free = [s for s in range(self._slots) if s not in used]
+            used = np.zeros(self._slots, dtype=bool)
+            used[np.fromiter(self._index.values(), np.int64, len(self._index))] = True
+            free = np.flatnonzero(~used)
             if slot is not None:  # here but damaged: made again in its slot
                 pass
-            elif free:
-                slot = free[0]
+            elif len(free):
+                slot = int(free[0])
             elif self._slots < self.max_slots:
                 slot = self._slots
                 self._grow(min(GROW_SLOTS, self.max_slots - self._slots))
