@@ -409,6 +409,68 @@ def test_rows_store_keeps_the_most_recently_used_within_its_bound(tmp_path):
         _check(store, k)
 
 
+def test_rows_store_evicts_as_a_brute_force_lru_does(tmp_path, monkeypatch):
+    """Random reads and writes into a full store keep exactly the keys an LRU of its
+    slots keeps (strictly increasing clock: no ties)."""
+    from collections import OrderedDict
+
+    from wsl_gym.scoring import civ_store
+    from wsl_gym.scoring.civ_store import MIN_SLOTS
+
+    clock = iter(range(1, 10**6))
+    monkeypatch.setattr(civ_store.time, "time", lambda: float(next(clock)))
+    store = RowsStore(tmp_path / "s", "int16", 7, 16, 5, capacity=0)  # MIN_SLOTS slots
+    lru: OrderedDict[int, None] = OrderedDict()
+    rng = np.random.default_rng(0)
+    for _ in range(600):
+        k = int(rng.integers(150))
+        if k in lru and rng.random() < 0.5:
+            assert store.get(_key(k)) is not None
+            lru.move_to_end(k)
+        elif k not in lru:
+            store.put(_key(k), *_store_arrays(k))
+            lru[k] = None
+            if len(lru) > MIN_SLOTS:
+                lru.popitem(last=False)
+        assert {key for key in range(150) if _key(key) in store} == set(lru)
+    for k in lru:
+        _check(store, k)
+
+
+def test_rows_store_learns_others_writes_from_its_journal(tmp_path, monkeypatch):
+    """A second handle indexes another's writes by the slots its journal names (no read
+    of every slot header) and reads them all when more were written than it holds; a
+    store whose header has no counts yet is counted once."""
+    from wsl_gym.scoring import civ_store
+
+    path = tmp_path / "rows-j-int16"
+    writer = RowsStore(path, "int16", 7, 16, 5, capacity=10**9)
+    reader = RowsStore(path, "int16", 7, 16, 5, capacity=10**9)
+    for k in range(5):
+        writer.put(_key(k), *_store_arrays(k))
+    full_reads = []
+    real = RowsStore._refresh
+    monkeypatch.setattr(RowsStore, "_refresh", lambda self, full=False: (
+        full_reads.append(full), real(self, full))[1])
+    reader.refresh()
+    assert not any(full_reads) and len(reader) == 5
+    for k in range(5):
+        _check(reader, k)
+    for k in range(5, 5 + civ_store.JOURNAL + 1):  # more than the journal holds
+        writer.put(_key(k), *_store_arrays(k % 7))
+    reader.refresh()
+    assert any(full_reads) and len(reader) == 6 + civ_store.JOURNAL
+    monkeypatch.undo()
+    with open(writer.file, "r+b") as f:  # as written before the header counted slots
+        f.seek(civ_store._TALLY)
+        f.write(bytes(civ_store.FILE_HEADER - civ_store._TALLY))
+    old = RowsStore(path, "int16", 7, 16, 5, capacity=10**9)
+    old.put(_key(10**6), *_store_arrays(0))
+    again = RowsStore(path, "int16", 7, 16, 5, capacity=10**9)
+    assert len(again) == 7 + civ_store.JOURNAL
+    _check(again, 0)
+
+
 def test_a_truncated_or_damaged_rows_store_is_named_not_trusted(tmp_path):
     path = tmp_path / "rows-d-int16"
     _write_keys(path, range(3))

@@ -6,7 +6,10 @@ header (a sequence number, the time it was last used, the RoI count, a checksum 
 payload, the image's 32-character key) and its payload: RoI boxes ``(P, 4)`` float32,
 its kernel rows ``(P, M)``, one scale per row (float32) and refinement features ``(P, r)``.
 The slot headers are the index: a process reads them all when it opens the store (one
-strided read) and again when a key is missing.
+strided read). The file header also counts the slots in use and keeps a journal of the
+last :data:`JOURNAL` slots written, so that a process learns what the others wrote by
+reading those slots' headers, not all of them (a whole read of a 23,000-slot store's
+headers took ~10 ms a write; a store with no count yet is read whole once and counted).
 
 ``kind`` is :data:`ROWS_KINDS`: ``"float32"`` keeps the raw kernel rows ``K`` and float32
 refinement features (CIV's exact path: the same bits as rows computed in memory, scored
@@ -61,6 +64,15 @@ MIN_SLOTS = 64
 """Slots a store may always hold, whatever its bound (a bound below it is raised to it)."""
 KEY_BYTES = 32
 _SEQ, _STAMP, _COUNT, _SUM, _KEY = 0, 8, 16, 24, 32  # offsets in a slot header
+_TALLY = 1024
+"""Where the file header's counts start (the JSON layout ends before): a mark, the slots
+in use (always a prefix: a write takes the first free slot), the writes so far and the
+journal, the slots of the last :data:`JOURNAL` writes (write ``w`` at ``w % JOURNAL``)."""
+_TALLY_MARK = 0x43495620746C6C79
+JOURNAL = (FILE_HEADER - _TALLY - 24) // 8
+EVICT_BATCH = 64
+"""Least recently used slots found per read of every slot's time stamp (a write that
+evicts takes the next of them still unused since)."""
 
 
 @numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
@@ -168,14 +180,18 @@ class RowsStore:
         self._slots = 0
         self._index: dict[bytes, int] = {}
         self._verified: dict[int, int] = {}
+        self._seen_writes = 0  # the journal's writes this process has indexed
+        self._evictable: list[tuple[int, float]] = []  # (slot, its stamp then), oldest last
         self.path.mkdir(parents=True, exist_ok=True)
         # held while open: the cache evictor (wsl_gym.cache) leaves a store in use alone
         self._in_use = InUse.hold(self.path / "slots.inuse")
         with file_lock(self._lock):
             if not self.file.exists() or self.file.stat().st_size == 0:
                 header = json.dumps(self.layout).encode()
+                tally = np.array([_TALLY_MARK, 0, 0], np.uint64).tobytes()
                 with open(self.file, "wb") as f:
-                    f.write(MAGIC + header + b"\0" * (FILE_HEADER - len(MAGIC) - len(header)))
+                    f.write((MAGIC + header).ljust(_TALLY, b"\0")
+                            + tally.ljust(FILE_HEADER - _TALLY, b"\0"))
         self._check_header()
         self._refresh(full=True)
 
@@ -192,12 +208,42 @@ class RowsStore:
             raise ValueError(f"CIV rows store {self.file} is damaged (no store header); "
                              "delete its folder and it is made again")
         try:
-            found = json.loads(head[len(MAGIC):].rstrip(b"\0"))
+            found = json.loads(head[len(MAGIC):_TALLY].rstrip(b"\0"))
         except ValueError:
             found = None
         if found != self.layout:
             raise ValueError(f"CIV rows store {self.file} has layout {found}, not "
                              f"{self.layout}; delete its folder and it is made again")
+
+    def _tally(self) -> np.ndarray:
+        """The file header's counts (:data:`_TALLY`): mark, slots in use, writes, journal."""
+        return np.ndarray((3 + JOURNAL,), dtype=np.uint64, buffer=self._mm, offset=_TALLY)
+
+    def _read_journal(self) -> None:
+        """Index the slots the journal names since this process last read it (every slot,
+        when more were written since than it holds)."""
+        if self._mm is None:
+            return
+        tally = self._tally()
+        writes = int(tally[2])
+        new = writes - self._seen_writes
+        if new <= 0:
+            return
+        slots = tally[3 + np.arange(self._seen_writes, writes) % JOURNAL] if new <= JOURNAL \
+            else None
+        if slots is None or int(tally[2]) - self._seen_writes > JOURNAL:  # overwritten since
+            self._refresh(full=True)
+        else:
+            for slot in dict.fromkeys(slots.tolist()):
+                if slot < self._slots:
+                    self._index_slot(int(slot))
+        self._seen_writes = writes
+
+    def _index_slot(self, slot: int) -> None:
+        key = bytes(self._mm[self._base(slot) + _KEY:self._base(slot) + _KEY + KEY_BYTES])
+        key = key.rstrip(b"\0")
+        if key and int(self._field(slot, _SEQ)[0]) % 2 == 0:
+            self._index[key] = slot
 
     def _refresh(self, full: bool = False) -> None:
         """Map the file again if it grew; index the new slots (all of them if ``full``)."""
@@ -224,6 +270,8 @@ class RowsStore:
                           offset=FILE_HEADER + start * self.slot_bytes + _KEY,
                           strides=(self.slot_bytes,))
         seqs = self._header_view(np.uint64, _SEQ)[start:]
+        if full:
+            self._seen_writes = int(self._tally()[2])  # read before the headers
         whole = np.flatnonzero((seqs % 2 == 0) & (keys != b""))  # written, not being written
         self._index.update(zip(keys[whole].tolist(), (whole + start).tolist(), strict=True))
 
@@ -253,8 +301,9 @@ class RowsStore:
         return len(self._index)
 
     def refresh(self) -> None:
-        """Index what other processes wrote since (a full scan of the slot headers)."""
-        self._refresh(full=True)
+        """Index what other processes wrote since (the slots the journal names)."""
+        self._refresh()
+        self._read_journal()
 
     def get(self, key: str) -> tuple[dict[str, np.ndarray], tuple[int, int]] | None:
         """The arrays of ``key`` (``boxes``, ``rows``, ``scale``, ``refine``: views of the
@@ -309,24 +358,56 @@ class RowsStore:
         if n > self.layout["P"]:
             raise ValueError(f"{n} RoIs do not fit a slot of {self.layout['P']}")
         with file_lock(self._lock):
-            self._refresh(full=True)
+            self.refresh()
+            used = self._used_slots()
             slot = self._index.get(k)
             if slot is not None and self._intact(slot):
                 return
-            used = np.zeros(self._slots, dtype=bool)
-            used[np.fromiter(self._index.values(), np.int64, len(self._index))] = True
-            free = np.flatnonzero(~used)
             if slot is not None:  # here but damaged: made again in its slot
                 pass
-            elif len(free):
-                slot = int(free[0])
+            elif used < self._slots:
+                slot = used
             elif self._slots < self.max_slots:
                 slot = self._slots
                 self._grow(min(GROW_SLOTS, self.max_slots - self._slots))
             else:
-                stamps = self._header_view(np.float64, _STAMP)
-                slot = int(np.argmin(stamps))
+                slot = self._least_recently_used()
             self._write(slot, k, n, boxes, rows, scale, refine)
+            tally = self._tally()
+            writes = int(tally[2])
+            tally[3 + writes % JOURNAL] = slot
+            tally[1] = max(used, slot + 1)
+            tally[2] = writes + 1
+
+    def _used_slots(self) -> int:
+        """Slots in use (a prefix): the file header's count; a store written before it
+        counted them is read whole once and counted (under the lock)."""
+        if self._mm is None:
+            return 0
+        tally = self._tally()
+        if int(tally[0]) != _TALLY_MARK:
+            self._refresh(full=True)
+            tally[1:] = 0
+            tally[1] = 1 + max(self._index.values(), default=-1)
+            tally[0] = _TALLY_MARK
+            self._seen_writes = 0
+        return int(tally[1])
+
+    def _least_recently_used(self) -> int:
+        """The slot least recently used, for a write into a full store: the next of the
+        :data:`EVICT_BATCH` oldest found by the last read of every stamp whose stamp has
+        not moved since (a slot used since is no longer among the oldest), else a new
+        read (under the lock)."""
+        while self._evictable:
+            slot, stamp = self._evictable.pop()
+            if self._field(slot, _STAMP, np.float64)[0] == stamp:
+                return slot
+        stamps = self._header_view(np.float64, _STAMP).copy()
+        n = min(EVICT_BATCH, len(stamps))
+        oldest = np.argpartition(stamps, n - 1)[:n]
+        oldest = oldest[np.lexsort((oldest, stamps[oldest]))]  # by stamp, then slot
+        self._evictable = [(int(s), float(stamps[s])) for s in oldest[:0:-1]]
+        return int(oldest[0])
 
     def _grow(self, slots: int) -> None:
         size = FILE_HEADER + (self._slots + slots) * self.slot_bytes
