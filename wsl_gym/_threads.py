@@ -38,12 +38,12 @@ _pool_lock = threading.Lock()
 
 
 def _workers(n: int) -> ThreadPoolExecutor:
-    """The process's threads for ranges, at least ``n`` of them (more made when asked)."""
+    """The process's threads for ranges, at least ``n`` of them (more made when asked).
+    A smaller pool is dropped, not shut down: a caller in another thread may be about to
+    submit to it; its threads end once no one holds it."""
     global _pool, _pool_size
     with _pool_lock:
         if _pool is None or _pool_size < n:
-            if _pool is not None:
-                _pool.shutdown(wait=False)
             _pool, _pool_size = ThreadPoolExecutor(n, thread_name_prefix="wsl-gym-ranges"), n
         return _pool
 

@@ -225,25 +225,23 @@ class RowsStore:
         if self._mm is None:
             return
         tally = self._tally()
-        writes = int(tally[2])
-        new = writes - self._seen_writes
-        if new <= 0:
+        seen, writes = self._seen_writes, int(tally[2])
+        if writes <= seen:
             return
-        slots = tally[3 + np.arange(self._seen_writes, writes) % JOURNAL] if new <= JOURNAL \
-            else None
-        if slots is None or int(tally[2]) - self._seen_writes > JOURNAL:  # overwritten since
+        slots = tally[3 + np.arange(seen, writes) % JOURNAL]  # a copy
+        if writes - seen > JOURNAL or int(tally[2]) - seen > JOURNAL:  # overwritten since
             self._refresh(full=True)
         else:
             for slot in dict.fromkeys(slots.tolist()):
-                if slot < self._slots:
-                    self._index_slot(int(slot))
+                key = self._key_at(slot) if slot < self._slots else b""
+                if key and int(self._field(slot, _SEQ)[0]) % 2 == 0:
+                    self._index[key] = slot
         self._seen_writes = writes
 
-    def _index_slot(self, slot: int) -> None:
-        key = bytes(self._mm[self._base(slot) + _KEY:self._base(slot) + _KEY + KEY_BYTES])
-        key = key.rstrip(b"\0")
-        if key and int(self._field(slot, _SEQ)[0]) % 2 == 0:
-            self._index[key] = slot
+    def _key_at(self, slot: int) -> bytes:
+        """The key in slot ``slot``'s header (``b""``: never written)."""
+        base = self._base(slot) + _KEY
+        return bytes(self._mm[base:base + KEY_BYTES]).rstrip(b"\0")
 
     def _refresh(self, full: bool = False) -> None:
         """Map the file again if it grew; index the new slots (all of them if ``full``)."""
@@ -313,8 +311,7 @@ class RowsStore:
         if slot is None:
             return None
         seq = int(self._field(slot, _SEQ)[0])
-        if seq % 2 or bytes(self._mm[self._base(slot) + _KEY:self._base(slot) + _KEY
-                                     + KEY_BYTES]) != k:
+        if seq % 2 or self._key_at(slot) != k:
             self._index.pop(k, None)  # overwritten since we looked
             return None
         n = int(self._field(slot, _COUNT)[0])
@@ -385,12 +382,10 @@ class RowsStore:
         if self._mm is None:
             return 0
         tally = self._tally()
-        if int(tally[0]) != _TALLY_MARK:
+        if int(tally[0]) != _TALLY_MARK:  # its writes and journal: zeros, or this code's
             self._refresh(full=True)
-            tally[1:] = 0
             tally[1] = 1 + max(self._index.values(), default=-1)
             tally[0] = _TALLY_MARK
-            self._seen_writes = 0
         return int(tally[1])
 
     def _least_recently_used(self) -> int:
@@ -425,8 +420,7 @@ class RowsStore:
 
     def _write(self, slot: int, k: bytes, n: int, boxes, rows, scale, refine) -> None:
         old = int(self._field(slot, _SEQ)[0])
-        old_key = bytes(self._mm[self._base(slot) + _KEY:self._base(slot) + _KEY + KEY_BYTES])
-        self._index.pop(old_key, None)
+        self._index.pop(self._key_at(slot), None)
         seq = old + 1 + (old % 2)  # odd: being written
         self._field(slot, _SEQ)[0] = seq
         arrays = self._arrays(slot, self.layout["P"])
