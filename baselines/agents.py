@@ -292,14 +292,55 @@ class CIVCacheShare(BaseCallback):
         self.mark()
 
     def mark(self) -> None:
-        counts = self.training_env.get_attr("civ_counts")
-        trials, extracted = sum(t for t, _ in counts), sum(e for _, e in counts)
+        trials, extracted = _civ_counts(self.training_env)
         new_trials, new_extracted = trials - self._marked[0], extracted - self._marked[1]
         if new_trials > 0:
             self.marks.append({"timesteps": int(self.num_timesteps), "civ_trials": new_trials,
                                "stitched_images_extracted": new_extracted,
                                "share_from_cache": 1 - new_extracted / new_trials})
         self._marked = (trials, extracted)
+
+
+EVALUATION_COSTS = ("seconds", "civ_trials", "stitched_images_extracted")
+"""What :func:`evaluation_on_free_cores` records of each evaluation, beside its returns."""
+
+
+def evaluation_on_free_cores(eval_cls: type[EvalCallback], threads: int) -> type[EvalCallback]:
+    """``eval_cls`` (SB3's evaluation callback or sb3-contrib's masked one) evaluating on
+    ``threads`` torch threads, then back to this process's own: the training workers wait
+    for an evaluation, so their cores are free (a cold evaluation extracts stitched images
+    for CIV). It keeps each evaluation's :data:`EVALUATION_COSTS` in ``costs``, in the
+    order of ``evaluations_timesteps``."""
+
+    class Evaluation(eval_cls):
+        def __init__(self, *args, **kwargs) -> None:
+            super().__init__(*args, **kwargs)
+            self.costs: list[dict] = []
+
+        def _on_step(self) -> bool:
+            if not (self.eval_freq > 0 and self.n_calls % self.eval_freq == 0):
+                return super()._on_step()
+            before = _civ_counts(self.eval_env)
+            own = torch.get_num_threads()
+            torch.set_num_threads(threads)
+            started = time.perf_counter()
+            try:
+                return super()._on_step()
+            finally:
+                torch.set_num_threads(own)
+                trials, extracted = (a - b for a, b in zip(_civ_counts(self.eval_env), before,
+                                                           strict=True))
+                self.costs.append(dict(zip(EVALUATION_COSTS, (
+                    time.perf_counter() - started, trials, extracted), strict=True)))
+
+    Evaluation.__name__ = Evaluation.__qualname__ = f"{eval_cls.__name__}OnFreeCores"
+    return Evaluation
+
+
+def _civ_counts(venv: VecEnv) -> tuple[int, int]:
+    """CIV trials and stitched images extracted by ``venv``'s envs so far."""
+    counts = venv.get_attr("civ_counts")
+    return sum(t for t, _ in counts), sum(e for _, e in counts)
 
 
 TENSORBOARD_HINT = "pip install 'wsl-gym[tensorboard]'"
@@ -409,10 +450,11 @@ class ResumableCheckpoints(BaseCallback):
                 "replay_buffer": buffer is not None,
                 "evaluations": [
                     {"timesteps": int(t), "returns": np.asarray(r).tolist(),
-                     "lengths": np.asarray(n).tolist()}
-                    for t, r, n in zip(evaluation.evaluations_timesteps,
-                                       evaluation.evaluations_results,
-                                       evaluation.evaluations_length, strict=True)]})
+                     "lengths": np.asarray(n).tolist(), **cost}
+                    for t, r, n, cost in zip(evaluation.evaluations_timesteps,
+                                             evaluation.evaluations_results,
+                                             evaluation.evaluations_length, evaluation.costs,
+                                             strict=True)]})
         atomic_write_json(self.folder / RUN_STATE, self.state)
         if checkpoint:
             for old in self.folder.glob(replay_buffer_file(self.name, "*")):
@@ -498,6 +540,7 @@ def _restore_evaluations(evaluation: EvalCallback, checkpoint: dict, n_calls: in
         evaluation.evaluations_timesteps.append(entry["timesteps"])
         evaluation.evaluations_results.append(entry["returns"])
         evaluation.evaluations_length.append(entry["lengths"])
+        evaluation.costs.append({k: entry[k] for k in EVALUATION_COSTS if k in entry})
     if checkpoint["evaluations"]:
         means = [np.mean(e["returns"]) for e in checkpoint["evaluations"]]
         evaluation.best_mean_reward, evaluation.last_mean_reward = max(means), means[-1]
@@ -570,6 +613,9 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
         from sb3_contrib.common.maskable.callbacks import MaskableEvalCallback as Eval
     else:
         Eval = EvalCallback
+    cores = os.cpu_count() or 1
+    Eval = evaluation_on_free_cores(Eval, min(cores, config.n_envs * (
+        config.threads or max(1, cores // config.n_envs))))
     every = max(1, config.eval_every // config.n_envs)
     evaluation = Eval(eval_env, n_eval_episodes=config.eval_episodes, eval_freq=every,
                       log_path=str(folder), deterministic=acts_greedily(cls), verbose=0)
@@ -636,6 +682,9 @@ def _train(config: TrainConfig, out: Path, folder: Path, progress: bool, resume:
         "evaluations": [{"timesteps": int(t), "mean_return": float(np.mean(r))}
                         for t, r in zip(evaluation.evaluations_timesteps,
                                         evaluation.evaluations_results, strict=True)],
+        # what each evaluation cost (seconds, CIV trials, stitched images extracted)
+        "evaluation_costs": [{"timesteps": int(t), **cost} for t, cost in zip(
+            evaluation.evaluations_timesteps, evaluation.costs, strict=True) if cost],
         "parts": state["parts"],
     }
     if civ_share.marks:  # per 10,000 steps, every part's (in the checkpoints' state)

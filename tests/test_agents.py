@@ -12,7 +12,9 @@ from dataclasses import replace
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import EvalCallback
 
 import wsl_gym
 from baselines.agents import (
@@ -22,6 +24,7 @@ from baselines.agents import (
     TrainConfig,
     checkpoint_folder,
     checkpoints,
+    evaluation_on_free_cores,
     heldout_gains,
     load_agent,
     make_vec_env,
@@ -62,6 +65,8 @@ def test_train_writes_a_loadable_model_and_its_run(model, root):
     assert record["env_steps"] >= 192
     assert record["train_range"] == [0, 40] and record["validation_range"] == [40, 60]
     assert record["evaluations"], "the periodic evaluation never ran"
+    assert [c["timesteps"] for c in record["evaluation_costs"]] == [
+        e["timesteps"] for e in record["evaluations"]]
     assert record["observation_shape"] == [18]
     with pytest.raises(ValueError, match="observation_space"):
         load_agent(model, gym.make(wsl_gym.ENV_IDS[0], scenario=root, window=20, budget=3))
@@ -463,3 +468,33 @@ def test_the_run_records_the_share_of_civ_trials_served_from_the_cache(root):
          "share_from_cache": 0.5},
         {"timesteps": 16, "civ_trials": 10, "stitched_images_extracted": 0,
          "share_from_cache": 1.0}]
+
+
+def test_an_evaluation_runs_on_the_free_cores_and_records_its_cost(root, tmp_path):
+    class Spy(EvalCallback):
+        seen: list = []
+
+        def _on_step(self):
+            self.seen.append(torch.get_num_threads())
+            return super()._on_step()
+
+    settings = {"window": 8, "budget": 3}
+    env = make_vec_env(str(root), {**settings, "stream_range": (0, 40)}, 1, 0)
+    evaluation = evaluation_on_free_cores(Spy, 3)(
+        validation_env(TrainConfig(scenario=str(root), env=settings), [(40, 60)], settings),
+        n_eval_episodes=1, eval_freq=32, log_path=str(tmp_path), verbose=0)
+    own = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        PPO("MlpPolicy", env, n_steps=32, batch_size=32, n_epochs=1, seed=0).learn(
+            64, callback=evaluation)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(own)
+    # every step passes through the callback; the two evaluations ran on 3 threads
+    assert Spy.seen.count(3) == 2 and set(Spy.seen) == {1, 3}
+    costs = evaluation.costs
+    assert len(costs) == len(evaluation.evaluations_timesteps) == 2
+    assert all(c["seconds"] > 0 and c["civ_trials"] >= c["stitched_images_extracted"] >= 0
+               for c in costs)
+    assert sum(c["civ_trials"] for c in costs) > 0, "the validation episodes ran no CIV trial"

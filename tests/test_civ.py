@@ -541,17 +541,25 @@ def test_a_full_disk_is_an_error_naming_the_store_and_its_bound(tmp_path, monkey
         tmp_path / "s", "int16", 7, 16, 5, capacity=10**9)) == 0
 
 
-def test_the_features_files_are_pruned_to_their_share_of_the_bound(setting, tmp_path,
-                                                                    monkeypatch):
+def test_the_features_files_are_pruned_to_what_the_rows_stores_leave_of_the_bound(
+        setting, tmp_path, monkeypatch):
     scenario, _, det, extractor = setting
-    monkeypatch.setenv("WSL_GYM_CIV_CACHE_GB", "0.000004")  # 4 kB: 1 kB of RoI files
+    monkeypatch.setenv("WSL_GYM_CIV_CACHE_GB", "0.000004")  # 4 kB
     civ = CrossImageValidator(extractor, scenario.labeled, CIVConfig(seed=4), tmp_path)
-    for k in range(6):
+    for k in range(12):
         (tmp_path / f"{k:032x}.npys").write_bytes(b"x" * 300)
         os.utime(tmp_path / f"{k:032x}.npys", (k, k))
+    assert civ.prune_features() == 12 * 300  # no store: the whole bound, 4 kB, is theirs
+    assert len(list(tmp_path.glob("*.npys"))) == 12
+    (tmp_path / "rows-a").mkdir()
+    (tmp_path / "rows-a" / "slots").write_bytes(b"x" * 3000)  # leaves them 1 kB
     assert civ.prune_features() <= 900
     assert sorted(p.name for p in tmp_path.glob("*.npys")) == [f"{k:032x}.npys"
-                                                             for k in (3, 4, 5)]
+                                                             for k in (9, 10, 11)]
+    (tmp_path / "rows-b").mkdir()
+    (tmp_path / "rows-b" / "slots").write_bytes(b"x" * 3000)  # over it: 1 - ROWS_SHARE
+    assert civ.prune_features() <= 0.9 * 400
+    assert [p.name for p in tmp_path.glob("*.npys")] == [f"{11:032x}.npys"]
     monkeypatch.setenv("WSL_GYM_CIV_CACHE_GB", "x")
     with pytest.raises(ValueError, match="WSL_GYM_CIV_CACHE_GB"):
         CrossImageValidator(extractor, scenario.labeled)

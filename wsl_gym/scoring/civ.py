@@ -183,10 +183,15 @@ once per episode, so memory only serves later episodes of one process: with the 
 against 3.50 GB unbounded (``benchmarks/memory.py``)."""
 
 
-ROWS_SHARE, FEATURES_SHARE = 0.75, 0.25
-"""Shares of the disk bound (``WSL_GYM_CIV_CACHE_GB``, default 8 GB) of one scenario's CIV
-cache taken by the rows stores (least recently used slots reused) and by the stitched
-images' RoI files (least recently used deleted, :meth:`CrossImageValidator.prune_features`)."""
+ROWS_SHARE = 0.9
+"""Share of the disk bound (``WSL_GYM_CIV_CACHE_GB``, default 8 GB) of one scenario's CIV
+cache that its rows stores may take (least recently used slots reused). The stitched
+images' RoI files take what the stores leave, and at least the rest of the bound (least
+recently used deleted, :meth:`CrossImageValidator.prune_features`): with no store, the
+whole bound; beside a full one, 10%. A slot holds what scoring an image needs (an image
+falls out of a full store and is extracted again when its RoI file went too), so it is the
+form worth the bytes: with ``proposals=100, rows="int16"`` a slot takes 0.25 MB, the
+image's RoI file 0.22 MB."""
 
 PLANNED_DETECTIONS = 200_000
 """Detections whose planned trials are kept in memory (then forgotten all at once)."""
@@ -513,17 +518,23 @@ class CrossImageValidator:
 
     def prune_features(self) -> int:
         """Delete the least recently used stitched images' RoI files of the disk cache
-        until they take at most ``FEATURES_SHARE`` of its bound; returns their bytes."""
-        files = []
+        until they take at most what its rows stores leave of its bound (at least
+        ``1 - ROWS_SHARE`` of it, :data:`ROWS_SHARE`); returns their bytes."""
+        files, stores = [], 0
         for entry in os.scandir(self.cache_dir):
-            if entry.name.endswith(CACHE_SUFFIX):
+            if entry.name.startswith("rows-") and entry.is_dir():
+                try:
+                    stores += os.stat(os.path.join(entry.path, "slots")).st_size
+                except FileNotFoundError:
+                    pass
+            elif entry.name.endswith(CACHE_SUFFIX):
                 try:
                     st = entry.stat()
                 except FileNotFoundError:
                     continue
                 files.append((st.st_mtime, st.st_size, entry.path))
         total = sum(size for _, size, _ in files)
-        limit = int(self.bound * FEATURES_SHARE)
+        limit = max(int(self.bound * (1 - ROWS_SHARE)), self.bound - stores)
         if total > limit:
             for _, size, path in sorted(files):
                 if total <= 0.9 * limit:
