@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import json
 import os
 import pickle
 import shutil
@@ -13,15 +14,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from reference import civ_reference
 
 from wsl_gym._io import Claim, InUse
+from wsl_gym.cache import WANTED_DIR
 from wsl_gym.data.boxes import box_iou
 from wsl_gym.detector import DetectorConfig, MinibootstrapConfig
 from wsl_gym.detector.bank import Detections
 from wsl_gym.detector.protocol import seed_detector
 from wsl_gym.features.extractor import FeatureExtractor
-from wsl_gym.scoring import CIVConfig, CrossImageValidator, paste
+from wsl_gym.scoring import CIVConfig, CrossImageValidator, civ_wanted, paste
 from wsl_gym.scoring.civ import _RowsStore
 from wsl_gym.scoring.civ_store import OLD_MAGICS, RowsStore, _checksum, quantise_rows
 
@@ -214,7 +217,8 @@ def test_processes_sharing_a_cache_extract_each_stitched_image_once(setting, tmp
     other = Claim.take(shared / f"{trials[0].key}.claim")  # being extracted elsewhere
     assert other is not None and Claim.take(other.path) is None
     (shared / f"{trials[1].key}.claim").touch()  # its claimer died before writing it
-    civ = CrossImageValidator(extractor, scenario.labeled, config, shared)
+    spy = CountingExtractor(extractor)
+    civ = CrossImageValidator(spy, scenario.labeled, config, shared)
     result = {}
     worker = threading.Thread(target=lambda: result.update(r=civ.validate(det, 1, frame, dets)))
     worker.start()
@@ -229,10 +233,78 @@ def test_processes_sharing_a_cache_extract_each_stitched_image_once(setting, tmp
     os.replace(tmp, shared / f"{trials[0].key}.npys")
     other.release(done=True)
     worker.join(timeout=300)
-    assert civ.extractions == 4
+    assert civ.extractions == 5 and spy.images == 4  # 5 missing here, 4 extracted here
     np.testing.assert_array_equal(result["r"].successes, expected.successes)
     np.testing.assert_array_equal(result["r"].consistency, expected.consistency)
     assert sorted(p.name for p in shared.iterdir()) == sorted(f"{t.key}.npys" for t in trials)
+
+
+class CountingExtractor:
+    """The extractor, counting the images it extracts (``slow``: seconds a call of the main
+    thread waits first, so that a helper thread takes the images left to it)."""
+
+    def __init__(self, inner: FeatureExtractor, slow: float = 0.0) -> None:
+        self.inner, self.slow, self.images = inner, slow, 0
+
+    def extract(self, images, *args, **kwargs):
+        if threading.current_thread() is threading.main_thread():
+            time.sleep(self.slow)
+        self.images += len(images)
+        return self.inner.extract(images, *args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+@pytest.fixture
+def one_torch_thread():
+    """This process on one torch thread, where CIV posts wanted images and helps."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_images_posted_as_wanted_are_extracted_by_a_helper_bit_for_bit(
+        setting, tmp_path, one_torch_thread):
+    """On one torch thread, a validator extracts half of a frame's missing images and posts
+    the rest as wanted; the helper thread (here this process's own) extracts those: the
+    files are those of a validator alone, bit for bit, the verdicts its verdicts, and no
+    want or claim is left."""
+    scenario, _, det, extractor = setting
+    frame, config = scenario.stream[1], CIVConfig(seed=4)
+    dets = _one(frame.boxes[0], frame.labels[0])
+    alone = CrossImageValidator(extractor, scenario.labeled, config, tmp_path / "alone")
+    expected = alone.validate(det, 1, frame, dets)
+    spy = CountingExtractor(extractor, slow=1.0)
+    civ = CrossImageValidator(spy, scenario.labeled, config, tmp_path / "shared")
+    result = civ.validate(det, 1, frame, dets)
+    assert civ.extractions == 5 and spy.images == 5 and civ.helped >= 2
+    np.testing.assert_array_equal(result.successes, expected.successes)
+    np.testing.assert_array_equal(result.consistency, expected.consistency)
+    for path in (tmp_path / "alone").glob("*.npys"):
+        assert (tmp_path / "shared" / path.name).read_bytes() == path.read_bytes()
+    assert not list((tmp_path / "shared" / WANTED_DIR).iterdir())
+    assert not list((tmp_path / "shared").glob("*.claim"))
+
+
+def test_a_want_that_is_not_one_is_dropped_unextracted(setting, tmp_path):
+    """A want whose JSON does not parse, or whose image is not the one its name's key
+    hashes, is deleted and nothing is extracted; a posted one is extracted once."""
+    scenario, _, det, extractor = setting
+    frame = scenario.stream[1]
+    spy = CountingExtractor(extractor)
+    civ = CrossImageValidator(spy, scenario.labeled, CIVConfig(seed=4), tmp_path)
+    _, trials = civ.plan(1, frame, _one(frame.boxes[0], frame.labels[0]))
+    civ_wanted.post(tmp_path, {t.key: t.image for t in trials[:2]})
+    wanted = tmp_path / WANTED_DIR
+    (wanted / f"{trials[0].key}.want").write_text("{not json")
+    (wanted / f"{trials[1].key}.want").write_text(json.dumps(trials[2].image))
+    civ_wanted.post(tmp_path, {trials[3].key: trials[3].image})
+    assert [civ.extract_wanted(wanted / f"{t.key}.want") for t in trials[:4]] == [
+        False, False, False, True]
+    assert spy.images == 1 and civ.helped == 1 and not list(wanted.iterdir())
+    assert civ.extract_wanted(wanted / f"{trials[3].key}.want") is False  # gone: done
 
 
 def test_batched_trials_match_the_one_at_a_time_reference(setting, tmp_path):

@@ -4,6 +4,7 @@ test_rendering.py)."""
 from __future__ import annotations
 
 import functools
+import shutil
 
 import gymnasium as gym
 import numpy as np
@@ -79,6 +80,21 @@ def test_episode_end_reports_the_test_map_within_the_budget(root):
         _, _, terminated, _, info = env.step(int(rng.integers(3)))
     assert 0.0 <= info["map_test"] <= 1.0
     assert info["queries_used"] <= SETTINGS["budget"]
+
+
+def test_an_env_that_never_reports_test_map_never_computes_the_seed_s_test_rows(
+        root, tmp_path):
+    fresh = shutil.copytree(root, tmp_path / "tiny",  # no seed caches: made here
+                            ignore=lambda _, names: [n for n in names if n.startswith("seed-")])
+    test_rows = lambda: list((fresh / "features").glob("seed-detector-*.test.*.npy"))  # noqa: E731
+    for report_test in (False, True):
+        env = make(fresh, report_test=report_test, cross_validate=False)
+        env.reset(seed=0)
+        terminated = False
+        while not terminated:
+            _, _, terminated, _, info = env.step(Action.SKIP)
+        assert ("map_test" in info) is report_test
+        assert bool(test_rows()) is report_test
 
 
 def test_info_carries_the_next_action_mask(root):

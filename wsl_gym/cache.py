@@ -36,6 +36,9 @@ __all__ = ["CACHE_BUDGET", "CacheEntry", "cache_budget", "clear", "enforce", "ev
 
 CACHE_BUDGET = "WSL_GYM_CACHE_GB"
 CIV_DIR = "civ"
+WANTED_DIR = "wanted"
+"""In ``civ/``: the stitched images processes ask others to extract
+(:mod:`wsl_gym.scoring.civ_wanted`); not a cache."""
 EVICT_LOCK = ".cache-evict.lock"
 """Held in ``features/`` while evicting, so that two evictors do not count twice."""
 _SEED_FILE = re.compile(r"seed-detector-([0-9a-f]{16})\.(.+)$")
@@ -198,6 +201,8 @@ def _civ_entries(scenario: Path, civ: Path) -> list[CacheEntry]:
     groups: dict[str, list[Path]] = {}
     entries = []
     for path in civ.iterdir():
+        if path.name == WANTED_DIR:
+            continue
         if path.is_dir():  # a store: its writers' locks taken before it goes
             kind = "civ-rows" if path.name.startswith("rows-") else "civ"
             locks = sorted(p for p in path.iterdir() if _is_lock(p.name))

@@ -15,7 +15,7 @@ from gymnasium import spaces
 from wsl_gym._device import checked_device
 from wsl_gym.data.boxes import box_iou
 from wsl_gym.data.images import read_image
-from wsl_gym.detector.bank import BANK_ROWS, Detections
+from wsl_gym.detector.bank import BANK_ROWS, Detections, FrameBank
 from wsl_gym.detector.online import DETECTION_THRESHOLD, DetectorConfig
 from wsl_gym.envs.assets import SEED_ROWS, load_assets
 from wsl_gym.metrics.errors import stacked_top_detection_errors
@@ -303,8 +303,9 @@ class StreamLabelingEnv(gym.Env):
         self.scenario = assets.scenario
         self.seed_detector = assets.seed
         self.seed_cache = assets.cache
-        self._stream, self._val, self._test = (assets.bank(s, cfg.device, cfg.seed_rows)
-                                               for s in ("stream", "val", "test"))
+        self._assets = assets
+        self._stream, self._val = (assets.bank(s, cfg.device, cfg.seed_rows)
+                                   for s in ("stream", "val"))
         self._image_features = np.asarray(assets.features["stream"].image_features,
                                           dtype=np.float32)
         self._seed_map_val = self.seed_detector.evaluate(self._val).map
@@ -312,13 +313,22 @@ class StreamLabelingEnv(gym.Env):
         if self._range[1] > len(self._stream):
             raise ValueError(f"stream_range {self._range} goes past the stream's "
                              f"{len(self._stream)} frames")
-        self._made: dict[str, Any] = {}  # the CIV validator and the pool, made on first use
+        self._made: dict[str, Any] = {}  # the test bank, CIV and the pool, made on first use
         self.detector = None
         self._episode = self.config
         # the seed's detections of stream frames, the same in every episode (until its
         # first retrain); then those of the current model, for its retrain interval
         self._seed_detections: dict[int, Detections] = {}
         self._model_detections: dict[int, Detections] = {}
+
+    @property
+    def _test(self) -> FrameBank:
+        """The test split's bank, made on first use: an env that never reports test mAP
+        (``report_test=False``) never computes the seed's test rows."""
+        if "test" not in self._made:
+            self._made["test"] = self._assets.bank("test", self.config.device,
+                                                   self.config.seed_rows)
+        return self._made["test"]
 
     @property
     def civ(self) -> CrossImageValidator:
@@ -658,7 +668,7 @@ class StreamLabelingEnv(gym.Env):
 
     def __getstate__(self) -> dict:
         state = {k: v for k, v in vars(self).items()
-                 if k not in ("_stream", "_val", "_test", "_made", "seed_detector",
+                 if k not in ("_assets", "_stream", "_val", "_made", "seed_detector",
                               "scenario", "_image_features", "_seed_detections",
                               "_model_detections")}
         return state

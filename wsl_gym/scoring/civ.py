@@ -35,12 +35,11 @@ class): the same frame and detection give the same trials, with or without the c
 
 from __future__ import annotations
 
-import hashlib
 import io
 import os
 from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path, PurePosixPath
 
@@ -54,6 +53,7 @@ from wsl_gym.data.images import read_image
 from wsl_gym.data.scenario import Frame
 from wsl_gym.detector.bank import Detections
 from wsl_gym.detector.online import OnlineDetector
+from wsl_gym.scoring import civ_wanted
 from wsl_gym.scoring.civ_store import (
     ROWS_KINDS,
     RowsStore,
@@ -61,6 +61,7 @@ from wsl_gym.scoring.civ_store import (
     quantise_rows,
     quantised_scores,
 )
+from wsl_gym.scoring.civ_wanted import image_key
 
 __all__ = ["CIVConfig", "CIVResult", "CrossImageValidator", "Trial", "paste", "paste_box"]
 
@@ -164,7 +165,7 @@ def paste_at(target: np.ndarray, crop: np.ndarray, box: np.ndarray) -> np.ndarra
 @dataclass(frozen=True)
 class Trial:
     """One planned CIV trial: which detection, class, target frame, source pixel box and
-    pasted box, and the key of its stitched image."""
+    pasted box, and its stitched image's name (what its ``key`` hashes)."""
 
     detection: int
     label: int
@@ -172,6 +173,7 @@ class Trial:
     source_box: tuple[int, int, int, int]
     pasted: np.ndarray
     key: str
+    image: tuple
 
 
 MEMORY_BYTES = 512 * 2**20
@@ -275,8 +277,9 @@ class CrossImageValidator:
     its ``device``. ``root``: the folder the images' paths are named from in the cache's
     keys (default: their resolved absolute paths). ``validate(detector, frame_index, frame,
     detections)`` returns a :class:`CIVResult`. ``trials`` and ``extractions`` count the
-    trials scored and the stitched images extracted for them so far (the others came from
-    the caches).
+    trials scored and the stitched images extracted for them so far, here or by another
+    process (the others came from the caches); ``helped``, the images this process's helper
+    extracted for others (:mod:`~wsl_gym.scoring.civ_wanted`).
     """
 
     def __init__(self, extractor, labeled: Sequence[Frame], config: CIVConfig | None = None,
@@ -303,6 +306,7 @@ class CrossImageValidator:
         self._rows = _RowsStore(self.memory_bytes)
         self.trials = 0
         self.extractions = 0
+        self.helped = 0
 
     def _targets(self, c: int) -> list[Frame]:
         """The labeled frames holding no object of class ``c`` (computed once per class)."""
@@ -338,8 +342,7 @@ class CrossImageValidator:
                  self._name(target.image_path), pasted.tolist())
         if self.config.proposals is not None:  # its own files: fewer RoIs than the exact path's
             image += (self.config.proposals,)
-        key = hashlib.sha256(repr(image).encode()).hexdigest()[:32]
-        return Trial(detection, c, target, (x1, y1, x2, y2), pasted, key)
+        return Trial(detection, c, target, (x1, y1, x2, y2), pasted, image_key(image), image)
 
     def _stitch(self, frame: Frame, trial: Trial) -> np.ndarray:
         """The stitched image of a trial: the source crop pasted at its drawn box."""
@@ -377,6 +380,7 @@ class CrossImageValidator:
         found = {key: self._load(key) for key in missing}
         todo = [t for key, t in missing.items() if found[key] is None]
         found = {key: v for key, v in found.items() if v is not None}
+        self.extractions += len(todo)  # here, or by another process for it
         found.update(self._extract(frame, todo) if self.cache_dir is None
                      else self._extract_shared(frame, todo))
         return found
@@ -442,7 +446,6 @@ class CrossImageValidator:
         if not trials:
             return {}
         results = self.extractor.extract([self._stitch(frame, t) for t in trials])
-        self.extractions += len(trials)
         n = self.config.proposals  # None: all of them
         return {t.key: self._save(t.key, r.boxes[:n], r.roi_features[:n].astype(np.float16))
                 for t, r in zip(trials, results, strict=True)}
@@ -452,11 +455,26 @@ class CrossImageValidator:
         """:meth:`_extract`, sharing the work with the other processes of this disk cache
         (a benchmark's SS baseline and SS positives-only episodes of one trial, run side
         by side, stitch mostly the same images): an image is claimed (:class:`Claim`)
-        before it is extracted, half of those pending per round; those claimed elsewhere
-        are loaded once written, waited for when nothing else is left, and extracted
-        here when their claimer died first."""
+        before it is extracted, half of those pending per round, and the rest posted as
+        wanted for other processes' idle helpers (:mod:`~wsl_gym.scoring.civ_wanted`);
+        those claimed elsewhere are loaded once written, waited for when nothing else is
+        left, and extracted here when their claimer died first."""
         found: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        pending = list(trials)
+        pending, posted = list(trials), set()
+        helping = civ_wanted.helping()
+        if helping and trials:
+            civ_wanted.start_helper(self)
+        try:
+            self._extract_rounds(frame, pending, found, posted if helping else None)
+        finally:
+            civ_wanted.withdraw(self.cache_dir, posted)
+        return found
+
+    def _extract_rounds(self, frame: Frame, pending: list[Trial],
+                        found: dict[str, tuple[np.ndarray, np.ndarray]],
+                        posted: set[str] | None) -> None:
+        """The rounds of :meth:`_extract_shared` (``posted``: the keys posted as wanted so
+        far, None when this process does not post)."""
         while pending:
             claimed, rest = [], []
             share = -(-len(pending) // 2)  # half a round: a process arriving at once takes the rest
@@ -470,6 +488,9 @@ class CrossImageValidator:
                 else:
                     claimed.append((t, claim))
             if claimed:
+                if posted is not None:
+                    posted |= civ_wanted.post(self.cache_dir, {
+                        t.key: t.image for t in rest if t.key not in posted})
                 try:
                     found.update(self._extract(frame, [t for t, _ in claimed]))
                 finally:
@@ -484,13 +505,47 @@ class CrossImageValidator:
                         frame, [t])[t.key]
                 finally:
                     claim.release(done=t.key in found)
-            pending = []
+            pending[:] = []
             for t in rest:
                 if (cached := self._load(t.key)) is not None:
                     found[t.key] = cached
                 else:
                     pending.append(t)
-        return found
+
+    def extract_wanted(self, want: Path) -> bool:
+        """Extract and save the stitched image that ``want`` names, for the process that
+        posted it (:mod:`~wsl_gym.scoring.civ_wanted`), unless it is claimed, written or
+        gone; returns whether it was extracted here."""
+        key = want.name.removesuffix(civ_wanted.WANT_SUFFIX)
+        claim = Claim.take(self._claim_path(key))
+        if claim is None:
+            return False
+        done = False
+        try:
+            if (self.cache_dir / f"{key}{CACHE_SUFFIX}").exists():
+                done = True
+                return False
+            image = civ_wanted.read_want(want)
+            if image is None:
+                return False
+            source, (x1, y1, x2, y2), target, pasted, *rois = image
+            crop = read_image(self._path(source))[y1:y2 + 1, x1:x2 + 1]
+            result = self.extractor.extract([paste_at(read_image(self._path(target)), crop,
+                                                      pasted)])[0]
+            n = rois[0] if rois else None
+            self._save(key, result.boxes[:n], result.roi_features[:n].astype(np.float16))
+            self.helped += 1
+            done = True
+            return True
+        finally:
+            claim.release(done=done)
+            if done:
+                want.unlink(missing_ok=True)
+
+    def _path(self, name: str) -> Path:
+        """The image a key's ``name`` (:meth:`_name`) names."""
+        return Path(name) if self.root is None or PurePosixPath(name).is_absolute() \
+            else self.root / name
 
     def _claim_path(self, key: str) -> Path:
         return self.cache_dir / f"{key}.claim"
@@ -570,8 +625,7 @@ class CrossImageValidator:
                 if len(self._planned) >= PLANNED_DETECTIONS:
                     self._planned.clear()
                 self._planned[memo] = planned
-            trials.extend(t if k == 0 else Trial(k, t.label, t.target, t.source_box,
-                                                 t.pasted, t.key) for t in planned)
+            trials.extend(t if k == 0 else replace(t, detection=k) for t in planned)
         return checked, trials
 
     def _stored_top(self, detector: OnlineDetector, arrays: dict[str, np.ndarray],
