@@ -288,6 +288,15 @@ def test_images_posted_as_wanted_are_extracted_by_a_helper_bit_for_bit(
     assert not list((tmp_path / "shared").glob("*.claim"))
 
 
+def test_helpers_are_off_with_more_torch_threads_or_the_switch(one_torch_thread, monkeypatch):
+    assert civ_wanted.helping()
+    monkeypatch.setenv(civ_wanted.HELPERS, "0")
+    assert not civ_wanted.helping()
+    monkeypatch.delenv(civ_wanted.HELPERS)
+    torch.set_num_threads(2)
+    assert not civ_wanted.helping()
+
+
 def test_a_want_that_is_not_one_is_dropped_unextracted(setting, tmp_path):
     """A want whose JSON does not parse, or whose image is not the one its name's key
     hashes, is deleted and nothing is extracted; a posted one is extracted once."""

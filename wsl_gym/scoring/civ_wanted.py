@@ -30,8 +30,10 @@ import torch
 from wsl_gym._io import atomic_write_bytes
 from wsl_gym.cache import WANTED_DIR
 
-__all__ = ["WANTED_DIR", "image_key", "helping", "post", "start_helper", "withdraw"]
+__all__ = ["HELPERS", "WANTED_DIR", "helping", "image_key", "post", "start_helper",
+           "withdraw"]
 
+HELPERS = "WSL_GYM_CIV_HELPERS"
 WANT_SUFFIX = ".want"
 POLL_SECONDS = 0.01
 """How often an idle helper looks for wanted images (a listing of a near-empty folder)."""
@@ -45,8 +47,9 @@ def image_key(image: tuple) -> str:
 
 def helping() -> bool:
     """Whether this process posts and helps: one torch thread, where helpers' bits are the
-    poster's."""
-    return torch.get_num_threads() == 1
+    poster's, unless ``$WSL_GYM_CIV_HELPERS`` is ``0`` (read when a process first extracts
+    stitched images, and by the processes it starts)."""
+    return torch.get_num_threads() == 1 and os.environ.get(HELPERS, "1") != "0"
 
 
 def post(cache_dir: Path, images: dict[str, tuple]) -> set[str]:
