@@ -286,6 +286,10 @@ def test_images_posted_as_wanted_are_extracted_by_a_helper_bit_for_bit(
         assert (tmp_path / "shared" / path.name).read_bytes() == path.read_bytes()
     assert not list((tmp_path / "shared" / WANTED_DIR).iterdir())
     assert not list((tmp_path / "shared").glob("*.claim"))
+    pid = os.fork()  # beside a running helper: the fork waits for any image it extracts
+    if pid == 0:
+        os._exit(0 if not civ_wanted._helpers else 1)  # a child starts with no helper
+    assert os.waitpid(pid, 0)[1] == 0
 
 
 def test_helpers_are_off_with_more_torch_threads_or_the_switch(one_torch_thread, monkeypatch):

@@ -124,8 +124,9 @@ class _Helper(threading.Thread):
                 return False
             if name.endswith(WANT_SUFFIX) and name not in self._failed:
                 try:
-                    if validator.extract_wanted(self.folder / name):
-                        return True
+                    with _extracting:
+                        if validator.extract_wanted(self.folder / name):
+                            return True
                 except Exception:  # noqa: BLE001 - the poster extracts it and reports
                     self._failed.add(name)
         return False
@@ -133,6 +134,9 @@ class _Helper(threading.Thread):
 
 _helpers: dict[Path, _Helper] = {}
 _helpers_lock = threading.Lock()
+_extracting = threading.Lock()
+"""Held by a helper while it extracts: a fork waits for it, so that no lock inside torch
+is held in the child by a thread that does not exist there."""
 
 
 def start_helper(validator) -> None:
@@ -159,10 +163,12 @@ def _stop_helpers() -> None:
 def _forget_helpers() -> None:
     """In a forked child: the parent's helpers are not there (the claims they held are
     closed there by :mod:`wsl_gym._io`'s fork handler)."""
-    global _helpers_lock
+    global _helpers_lock, _extracting
     _helpers.clear()
-    _helpers_lock = threading.Lock()
+    _helpers_lock, _extracting = threading.Lock(), threading.Lock()
 
 
 atexit.register(_stop_helpers)
-os.register_at_fork(after_in_child=_forget_helpers)
+os.register_at_fork(before=lambda: _extracting.acquire(),
+                    after_in_parent=lambda: _extracting.release(),
+                    after_in_child=_forget_helpers)
