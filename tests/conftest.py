@@ -6,6 +6,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+import torch
 
 from wsl_gym.data import Scenario, load_scenario
 from wsl_gym.data.synthetic import make_scenario
@@ -36,3 +37,11 @@ def tiny_features(tiny_dir: Path, tmp_path_factory: pytest.TempPathFactory
     scenario = load_scenario(root)
     prepare_features(scenario, progress=False)
     return scenario, load_features(scenario)
+
+
+@pytest.fixture
+def torch_threads():
+    """``torch.set_num_threads`` for the test; this process's count is restored after."""
+    before = torch.get_num_threads()
+    yield torch.set_num_threads
+    torch.set_num_threads(before)

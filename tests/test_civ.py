@@ -257,12 +257,9 @@ class CountingExtractor:
 
 
 @pytest.fixture
-def one_torch_thread():
+def one_torch_thread(torch_threads):
     """This process on one torch thread, where CIV posts wanted images and helps."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+    torch_threads(1)
 
 
 def test_images_posted_as_wanted_are_extracted_by_a_helper_bit_for_bit(

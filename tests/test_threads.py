@@ -14,11 +14,8 @@ from wsl_gym._threads import over_ranges
 
 
 @pytest.fixture
-def two_threads():
-    before = torch.get_num_threads()
-    torch.set_num_threads(2)
-    yield
-    torch.set_num_threads(before)
+def two_threads(torch_threads):
+    torch_threads(2)
 
 
 def test_ranges_cover_the_rows_in_order_on_two_threads(two_threads):

@@ -446,9 +446,15 @@ class CrossImageValidator:
         if not trials:
             return {}
         results = self.extractor.extract([self._stitch(frame, t) for t in trials])
-        n = self.config.proposals  # None: all of them
-        return {t.key: self._save(t.key, r.boxes[:n], r.roi_features[:n].astype(np.float16))
+        return {t.key: self._save_extracted(t.key, r, self.config.proposals)
                 for t, r in zip(trials, results, strict=True)}
+
+    def _save_extracted(self, key: str, result, proposals: int | None
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """A stitched image's first ``proposals`` RoIs (None: all) and their float16
+        features, from its extraction ``result``, saved to the disk cache."""
+        return self._save(key, result.boxes[:proposals],
+                          result.roi_features[:proposals].astype(np.float16))
 
     def _extract_shared(self, frame: Frame, trials: list[Trial]
                         ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -460,12 +466,12 @@ class CrossImageValidator:
         those claimed elsewhere are loaded once written, waited for when nothing else is
         left, and extracted here when their claimer died first."""
         found: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        pending, posted = list(trials), set()
+        posted: set[str] = set()
         helping = civ_wanted.helping()
         if helping and trials:
             civ_wanted.start_helper(self)
         try:
-            self._extract_rounds(frame, pending, found, posted if helping else None)
+            self._extract_rounds(frame, list(trials), found, posted if helping else None)
         finally:
             civ_wanted.withdraw(self.cache_dir, posted)
         return found
@@ -505,7 +511,7 @@ class CrossImageValidator:
                         frame, [t])[t.key]
                 finally:
                     claim.release(done=t.key in found)
-            pending[:] = []
+            pending = []
             for t in rest:
                 if (cached := self._load(t.key)) is not None:
                     found[t.key] = cached
@@ -532,8 +538,7 @@ class CrossImageValidator:
             crop = read_image(self._path(source))[y1:y2 + 1, x1:x2 + 1]
             result = self.extractor.extract([paste_at(read_image(self._path(target)), crop,
                                                       pasted)])[0]
-            n = rois[0] if rois else None
-            self._save(key, result.boxes[:n], result.roi_features[:n].astype(np.float16))
+            self._save_extracted(key, result, rois[0] if rois else None)
             self.helped += 1
             done = True
             return True
