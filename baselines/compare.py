@@ -3,7 +3,8 @@
 :func:`compare_table` reads benchmark rows (``results.json``) and, per scenario, ranks the
 paper's AL policies by their mean test mAP over the requested budgets, keeps the best
 ``n_heuristics`` and the best stream-based one (and the best AL + SS positives-only
-combination, for agents that also pseudo-label), and sets every learned agent beside them.
+combination and the best query-only learned agent, for agents that also pseudo-label),
+and sets every learned agent beside them.
 Models named ``<name>_s<seed>`` (or ``-s<seed>``) are seeds of one agent: their rows (all
 seeds x trials) are pooled into one line, with the mean training time and env steps of
 their run records (``<model>.json``, :func:`baselines.agents.train`).
@@ -80,6 +81,16 @@ def _paired(rows: list[dict], name: str, ref: dict, budget: int, by_trial: bool)
             else [d for v in by.values() for d in v])
 
 
+def _reference(rows: list[dict], name: str) -> dict[tuple[int, int], float]:
+    """A reference's test mAP per (trial, budget): its episode's, or the mean over its
+    seeds' episodes for a learned agent pooled from several seeds."""
+    by: dict[tuple[int, int], list[float]] = {}
+    for r in rows:
+        if agent_group(r["policy"]) == name:
+            by.setdefault((r["trial"], r["budget"]), []).append(r["map_test"])
+    return {key: float(np.mean(v)) for key, v in by.items()}
+
+
 def compare_table(rows: list[dict], budgets: Sequence[int], models: Sequence[str | Path] = (),
                   n_heuristics: int = 3, decimals: int = 1, by_trial: bool = False) -> str:
     """Markdown: per scenario with learned rows, the best ``n_heuristics`` AL policies (and
@@ -88,7 +99,9 @@ def compare_table(rows: list[dict], budgets: Sequence[int], models: Sequence[str
     all their rows (seeds x trials), with n, training time and env steps; then each learned
     agent's paired difference to the best stream-based heuristic (row by row against its
     episode of the same trial, budget: the same window and seed model), and a full-action
-    agent's (its run records: pseudo-label action and CIV on) to the best AL + SS one.
+    agent's (its run records: pseudo-label action and CIV on) to the best AL + SS one
+    and to the best query-only learned agent among the ``models`` (against the mean of
+    that agent's seeds on the same trial and budget).
     ``decimals``: digits after the point of every mean and half-width. ``by_trial``: each
     trial's differences averaged over the agent's seeds first, so the interval is over
     trials only (wider: the seeds of one trial share its window and its reference
@@ -117,11 +130,12 @@ def compare_table(rows: list[dict], budgets: Sequence[int], models: Sequence[str
         heuristics = (ranked[:n_heuristics] + [n for n in stream if n not in ranked[:n_heuristics]]
                       + combined)
         learned = sorted({agent_group(r["policy"]) for r in mine if ":" in r["policy"]})
+        query_only = sorted((n for n in learned if records.get(n) and score(n) > -np.inf
+                             and not _full_action(records[n])), key=score, reverse=True)[:1]
         for name in learned:
             full = _full_action(records.get(name, []))
-            for ref_name in stream + (combined if full else []):
-                ref = {(r["trial"], r["budget"]): r["map_test"] for r in mine
-                       if r["policy"] == ref_name}
+            for ref_name in stream + (combined + query_only if full else []):
+                ref = _reference(mine, ref_name)
                 cells = [_cell(_paired(mine, name, ref, b, by_trial), decimals)
                          for b in budgets]
                 paired.append(f"| {scenario} | {name} | {ref_name} | " + " | ".join(cells)

@@ -67,7 +67,8 @@ def test_compare_table_is_empty_without_learned_rows():
     assert compare_table([_row("k-means", 10, 0, 0.8)], [10]) == ""
 
 
-def test_full_action_agents_are_also_paired_with_the_best_al_ss_combination(tmp_path):
+def test_full_action_agents_are_also_paired_with_the_best_al_ss_combination_and_agent(
+        tmp_path):
     means = {"adaptive-window": 0.75, "adaptive-window+ss-positives": 0.82,
              "k-means+ss-positives": 0.79}
     rows = [_row(name, 10, t, m + 0.01 * t) for name, m in means.items() for t in range(3)]
@@ -80,20 +81,35 @@ def test_full_action_agents_are_also_paired_with_the_best_al_ss_combination(tmp_
             {"train_seconds": 60.0, "env_steps": 1000,
              "config": {"algo": "maskable_ppo", "env": env}}))
         models.append(tmp_path / f"{name}_s0.zip")
+    # a second seed of the query-only agent, and a weaker query-only agent: the reference
+    # is the best query-only agent's mean over its seeds on the same trial
+    rows += [_row("maskable_ppo:al_s1", 10, t, 0.78 - 0.02 * t) for t in range(3)]
+    rows += [_row("maskable_ppo:weak_s0", 10, t, 0.6) for t in range(3)]
+    for name in ("al_s1", "weak_s0"):
+        (tmp_path / f"{name}.json").write_text(json.dumps(
+            {"train_seconds": 60.0, "env_steps": 1000,
+             "config": {"algo": "maskable_ppo", "env": envs["al"]}}))
+        models.append(tmp_path / f"{name}.zip")
     table = compare_table(rows, [10], models).splitlines()
-    kinds = {line.split(" | ")[1]: line.split(" | ")[2] for line in table[2:6]}
+    kinds = {line.split(" | ")[1]: line.split(" | ")[2] for line in table[2:7]}
     assert kinds == {"adaptive-window": "stream-based",
                      "adaptive-window+ss-positives": "AL + SS",
-                     "maskable_ppo:al": "learned", "maskable_ppo:full": "learned"}
+                     "maskable_ppo:al": "learned", "maskable_ppo:full": "learned",
+                     "maskable_ppo:weak": "learned"}
     paired = [line for line in table if line.count(" | ") == 3 and "Δ" not in line
               and "---" not in line]
     vs_aw = confidence_interval([5.0, 4.0, 3.0])
     vs_ss = confidence_interval([-2.0, -3.0, -4.0])
+    vs_al = confidence_interval([1.0, 2.0, 3.0])  # 80 - (80 + 78 - 2t) / 2
+    al_vs_aw = confidence_interval([5.0, 4.0, 3.0, 3.0, 0.0, -3.0])  # seeds 0 and 1
+    vs_weak = confidence_interval([-15.0, -16.0, -17.0])
     cell = "{:.1f} ± {:.1f}".format
     assert paired == [
-        f"| w | maskable_ppo:al | adaptive-window | {cell(*vs_aw)} |",
+        f"| w | maskable_ppo:al | adaptive-window | {cell(*al_vs_aw)} |",
         f"| w | maskable_ppo:full | adaptive-window | {cell(*vs_aw)} |",
-        f"| w | maskable_ppo:full | adaptive-window+ss-positives | {cell(*vs_ss)} |"]
+        f"| w | maskable_ppo:full | adaptive-window+ss-positives | {cell(*vs_ss)} |",
+        f"| w | maskable_ppo:full | maskable_ppo:al | {cell(*vs_al)} |",
+        f"| w | maskable_ppo:weak | adaptive-window | {cell(*vs_weak)} |"]
 
 
 def test_compare_cli_refuses_negative_decimals():
