@@ -97,7 +97,7 @@ def coverage_table(rows: Sequence[dict], scenarios: dict[str, tuple[Scenario, np
                     f"{np.mean([r['queries_used'] for r in runs]):.1f} | "
                     f"{mean['classes']:.1f} of {n_classes} | "
                     f"{mean['sequences']:.1f} of {n_sequences} | {_mean_cost(cov)} | "
-                    f"{_query_positions(runs)} | "
+                    f"{_positions(runs)} | "
                     f"{100 * np.mean([r['map_test'] for r in runs]):.1f} |")
     return "\n".join(lines + corr) + "\n"
 
@@ -109,32 +109,35 @@ def _mean_cost(coverage: Sequence[dict[str, float]]) -> str:
     return f"{np.mean(costs):.2f}" if costs else "-"
 
 
-def _query_positions(runs: Sequence[dict]) -> str:
-    """Where the runs' queries fall, as shares of their episodes (0: the first frame, 1:
-    the last): the median over all queries and the mean over runs of the last query.
-    ``-`` when a run lacks ``first_frame`` (rows written before it was recorded)."""
-    if any("first_frame" not in r or not r.get("frames") for r in runs):
+def _positions(runs: Sequence[dict], key: str = "queried_frames") -> str:
+    """Where the runs' queries (or the frames of another ``key``: ``pseudo_label_frames``)
+    fall, as shares of their episodes (0: the first frame, 1: the last): the median over
+    all of them and the mean over runs of the last one. ``-`` when a run lacks
+    ``first_frame`` or ``key`` (rows written before they were recorded)."""
+    if any("first_frame" not in r or not r.get("frames") or key not in r for r in runs):
         return "-"
-    share = [[(q - r["first_frame"]) / max(r["frames"] - 1, 1) for q in r["queried_frames"]]
+    share = [[(q - r["first_frame"]) / max(r["frames"] - 1, 1) for q in r[key]]
              for r in runs]
     last = [s[-1] for s in share if s]
     if not last:
-        return "no queries"
+        return "none"
     return f"{np.median(np.concatenate(share)):.2f}, {np.mean(last):.2f}"
 
 
 def errors_table(rows: Sequence[dict]) -> str:
     """Markdown: per scenario, policy and budget with ``test_errors`` in its rows, the test
-    mAP (×100), the share of each kind among the top detections and the pseudo-labels'
-    precision and recall, means over trials ("-" without pseudo-labels)."""
+    mAP (×100), the share of each kind among the top detections, the pseudo-labels'
+    precision and recall ("-" without pseudo-labels), and the pseudo-label actions: how
+    many (mean over trials) and where they fall (median, last; as shares of the episode).
+    Rows of learned agents (``<algo>:NAME_s<seed>``) are pooled over seeds."""
     lines = ["| scenario | policy | budget | trials | test mAP | " + " | ".join(ERROR_KINDS)
              + " | pseudo-label precision | pseudo-label recall | pseudo-label negatives on / "
-             "near objects |",
-             "|---|---|---|---|---|" + "---|" * len(ERROR_KINDS) + "---|---|---|"]
-    keys = sorted({(r["scenario"], r["policy"], r["budget"]) for r in rows
+             "near objects | pseudo-label actions | pseudo-label actions at (median, last) |",
+             "|---|---|---|---|---|" + "---|" * len(ERROR_KINDS) + "---|---|---|---|---|"]
+    keys = sorted({(r["scenario"], agent_group(r["policy"]), r["budget"]) for r in rows
                    if r.get("test_errors")}, key=lambda k: (k[0], _order(k[1]), k[2]))
     for scenario, policy, budget in keys:
-        runs = [r for r in rows if (r["scenario"], r["policy"], r["budget"]) ==
+        runs = [r for r in rows if (r["scenario"], agent_group(r["policy"]), r["budget"]) ==
                 (scenario, policy, budget) and r.get("test_errors")]
         share = {k: np.mean([r["test_errors"][k] / r["test_errors"]["n_boxes"] for r in runs])
                  for k in ERROR_KINDS}
@@ -144,8 +147,16 @@ def errors_table(rows: Sequence[dict]) -> str:
         lines.append(f"| {scenario} | {policy} | {budget} | {len(runs)} | "
                      f"{100 * np.mean([r['map_test'] for r in runs]):.1f} | "
                      + " | ".join(kinds) + f" | {precision} | {recall} | "
-                     f"{_negatives(runs)} |")
+                     f"{_negatives(runs)} | {_actions(runs)} | "
+                     f"{_positions(runs, 'pseudo_label_frames')} |")
     return "\n".join(lines) + "\n" if len(lines) > 2 else ""
+
+
+def _actions(runs: Sequence[dict]) -> str:
+    """The mean pseudo-label actions a run took ("-" for rows without the count)."""
+    if any("pseudo_label_actions" not in r for r in runs):
+        return "-"
+    return f"{np.mean([r['pseudo_label_actions'] for r in runs]):.1f}"
 
 
 def _negatives(runs: Sequence[dict]) -> str:

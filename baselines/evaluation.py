@@ -115,7 +115,7 @@ def run_episode(policy: Policy, env, seed: int, options: dict | None = None) -> 
         "pseudo_boxes_correct": info["pseudo_boxes_correct"],
         "pseudo_objects": info["pseudo_objects"],
         "first_frame": first_frame, "queried_frames": queried,
-        "pseudo_label_actions": len(pseudo),
+        "pseudo_label_actions": len(pseudo), "pseudo_label_frames": pseudo,
         "frames": len(queried) + len(pseudo) + skipped,
         "wall_seconds": time.perf_counter() - start,
     }

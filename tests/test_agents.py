@@ -82,8 +82,11 @@ def test_evaluation_is_deterministic_by_seed_and_joins_the_tables(model, root, t
                           progress=False) for name in ("a", "b")]
     assert [r["policy"] for r in runs[0]] == ["maskable_ppo:mppo"] * 2
     for ra, rb in zip(*runs, strict=True):
-        for key in ("map_test", "queries_used", "queried_frames", "pseudo_labeled"):
+        for key in ("map_test", "queries_used", "queried_frames", "pseudo_labeled",
+                    "pseudo_label_frames"):
             assert ra[key] == rb[key]
+        assert len(ra["pseudo_label_frames"]) == ra["pseudo_label_actions"]
+        assert not set(ra["pseudo_label_frames"]) & set(ra["queried_frames"])
     assert [r["queries_used"] <= r["budget"] for r in runs[0]] == [True, True]
     table = (tmp_path / "a" / "table1.md").read_text()
     assert "| tiny | maskable_ppo:mppo |" in table

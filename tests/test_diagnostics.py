@@ -55,9 +55,9 @@ def test_tables_average_over_trials(tiny):
     table = errors_table(rows)
     lines = table.splitlines()
     assert lines[2].startswith("| tiny | supervised | 0 | 1 | 40.0 | 50% | 10% | 20% | 20% | - |")
-    assert lines[3].endswith("| - | - | 10% / 25% of 20 |")  # ss-baseline's negatives
+    assert lines[3].endswith("| - | - | 10% / 25% of 20 | - | - |")  # ss-baseline's negatives
     assert lines[4] == ("| tiny | ss-positives | 0 | 2 | 60.0 | 40% | 20% | 10% | 30% | 80% "
-                        "| 40% | - |")
+                        "| 40% | - | - | - |")
     assert len(lines) == 5  # k-means rows hold no errors
     cov = coverage_table(rows, {"tiny": (tiny, np.zeros((len(tiny.stream), 2)))})
     (line,) = [x for x in cov.splitlines() if x.startswith("| tiny | k-means | 2 | 2.0 |")]
@@ -65,6 +65,26 @@ def test_tables_average_over_trials(tiny):
     assert "| tiny | 2 | 2 | - | - | - |" in cov  # same frames, so no correlation
     assert errors_table(rows[4:]) == ""
     assert line.split(" | ")[7] == "-"  # rows without first_frame: no positions
+
+
+def test_errors_table_pools_seeds_and_says_where_the_pseudo_labels_fall(tiny):
+    e = {"correct": 5, "localisation": 1, "confusion": 2, "background": 2, "ignored": 0,
+         "n_boxes": 10}
+    rows = [_row("maskable_ppo:full_s0", 2, 0, 0.2, e, first_frame=10, frames=11,
+                 pseudo_label_actions=2, pseudo_label_frames=[10, 20], pseudo_boxes=4,
+                 pseudo_boxes_correct=3, pseudo_objects=6),
+            _row("maskable_ppo:full_s1", 2, 0, 0.4, e, first_frame=0, frames=21,
+                 pseudo_label_actions=1, pseudo_label_frames=[5], pseudo_boxes=6,
+                 pseudo_boxes_correct=6, pseudo_objects=10),
+            _row("maskable_ppo:none_s0", 2, 0, 0.3, e, first_frame=0, frames=21,
+                 pseudo_label_actions=0, pseudo_label_frames=[])]
+    lines = errors_table(rows).splitlines()
+    assert len(lines) == 4  # one line per agent, its seeds pooled
+    # 9 of 10 boxes right, 9 of 16 objects; shares 0 and 1 (seed 0), 0.25 (seed 1):
+    # median 0.25, the last ones' mean (1 + 0.25) / 2
+    assert lines[2] == ("| tiny | maskable_ppo:full | 2 | 2 | 30.0 | 50% | 10% | 20% | 20% "
+                        "| 90% | 56% | - | 1.5 | 0.25, 0.62 |")
+    assert lines[3].endswith("| - | - | - | 0.0 | none |")
 
 
 def test_learned_agents_pool_seeds_and_say_where_their_queries_fall(tiny):
