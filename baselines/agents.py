@@ -756,8 +756,6 @@ def heldout_gains(model: str | Path, scenario: str | Path, trials: int, window: 
     benchmark's episode of ``trials`` trials on ``scenario`` at its training budget (the
     env's ``budget``; ``wsl-gym train --budget 10,40`` records the largest), with
     its training env settings, frames ``window`` at a time (None: whole streams)."""
-    from baselines.benchmark import paper_policies
-
     record = run_record(model)
     if not record.get("config"):
         raise FileNotFoundError(f"no run record {Path(model).with_suffix('.json')} beside "
@@ -769,15 +767,42 @@ def heldout_gains(model: str | Path, scenario: str | Path, trials: int, window: 
               for steps, path in checkpoints(model)]
     gains: dict[int, list[float]] = {}
     for trial in range(trials):
-        env = gym.make(wsl_gym.ENV_IDS[0], scenario=scenario, seed=trial,
-                       observation=settings.get("observation", "v0"),
-                       **({} if window is None else {"window": window}))
-        supervised = paper_policies()["supervised"][0](trial)
-        seed_map = run_episode(supervised, env, seed=trial,
-                               options={"budget": 0, **supervised.episode_options()})["map_test"]
+        env, seed_map = _heldout_trial(scenario, trial, window, settings.get("observation", "v0"))
         for steps, agent in agents:
             row = run_episode(agent, env, seed=trial,
                               options={"budget": settings["budget"], **agent.episode_options()})
             gains.setdefault(steps, []).append(100 * (row["map_test"] - seed_map))
         env.close()
     return gains
+
+
+def heldout_reference_gains(policy: str, scenario: str | Path, trials: int,
+                            window: int | None, budget: int) -> list[float]:
+    """Held-out test mAP gain (points over the seed alone of the same trial) of the
+    heuristic ``policy`` (:func:`baselines.benchmark.make_policy`) at ``budget``, per trial:
+    the episodes :func:`heldout_gains` plays, a level to set the checkpoints against."""
+    from baselines.benchmark import make_policy
+
+    gains = []
+    for trial in range(trials):
+        env, seed_map = _heldout_trial(scenario, trial, window)
+        heuristic = make_policy(policy, trial)
+        row = run_episode(heuristic, env, seed=trial,
+                          options={"budget": budget, **heuristic.episode_options()})
+        gains.append(100 * (row["map_test"] - seed_map))
+        env.close()
+    return gains
+
+
+def _heldout_trial(scenario: str | Path, trial: int, window: int | None,
+                   observation: str = "v0") -> tuple[gym.Env, float]:
+    """The benchmark's env of ``trial`` on ``scenario`` and the test mAP of its seed alone
+    (Supervised)."""
+    from baselines.benchmark import paper_policies
+
+    env = gym.make(wsl_gym.ENV_IDS[0], scenario=scenario, seed=trial, observation=observation,
+                   **({} if window is None else {"window": window}))
+    supervised = paper_policies()["supervised"][0](trial)
+    seed_map = run_episode(supervised, env, seed=trial,
+                           options={"budget": 0, **supervised.episode_options()})["map_test"]
+    return env, seed_map

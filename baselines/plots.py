@@ -105,14 +105,17 @@ def plot_al_ss(rows: list[dict], scenario: str, path: str | Path) -> None:
 
 def plot_learning_curves(models: list[str | Path], path: str | Path,
                          heldout: dict[str, dict[int, list[float]]] | None = None,
-                         heldout_name: str = "held out") -> dict[str, int]:
+                         heldout_name: str = "held out",
+                         references: dict[str, list[float]] | None = None) -> dict[str, int]:
     """Validation return against env steps of trained models (their run records'
     ``evaluations``, :func:`baselines.agents.train`): models named ``NAME_s<seed>`` are seeds
     of one agent, drawn as their mean with a band from the lowest to the highest seed at
     the evaluations all of them reached. With ``heldout`` (per model, its checkpoints'
     held-out test mAP gains per trial, :func:`baselines.agents.heldout_gains`), a second
-    panel draws those the same way (each seed's mean over trials). Returns each agent's
-    seed count."""
+    panel draws those the same way (each seed's mean over trials), and each of
+    ``references`` (a heuristic's name -> its gains per trial,
+    :func:`baselines.agents.heldout_reference_gains`) as a level line at its mean. Returns
+    each agent's seed count."""
     agents: dict[str, list[dict]] = {}
     gains: dict[str, list[dict[int, float]]] = {}
     for model in models:
@@ -140,6 +143,10 @@ def plot_learning_curves(models: list[str | Path], path: str | Path,
             ax.plot(steps, values.mean(0), color=colour, marker=".",
                     label=f"{name} ({len(curves)} seed{'s' * (len(curves) > 1)})")
             ax.fill_between(steps, values.min(0), values.max(0), color=colour, alpha=0.2)
+        if curves_of is gains:
+            for k, (name, levels) in enumerate(sorted((references or {}).items())):
+                ax.axhline(float(np.mean(levels)), color="black", linestyle=("--", ":", "-.")[k % 3],
+                           label=f"{name} ({len(levels)} trial{'s' * (len(levels) > 1)})")
         ax.set_xlabel("env steps")
         ax.set_ylabel(ylabel)
         ax.set_title(f"{title} (band: lowest to highest seed)", fontsize=9)

@@ -26,6 +26,7 @@ from baselines.agents import (
     checkpoints,
     evaluation_on_free_cores,
     heldout_gains,
+    heldout_reference_gains,
     load_agent,
     make_vec_env,
     resume_seed,
@@ -259,15 +260,26 @@ def test_heldout_gains_are_the_benchmarks_gain_over_supervised(model, root, tmp_
     steps = json.loads(model.with_suffix(".json").read_text())["env_steps"]
     assert [s for s, _ in checkpoints(copy)] == [64, steps]
     gains = heldout_gains(copy, root, trials=2, window=20)
+    level = heldout_reference_gains("fixed-window", root, trials=2, window=20, budget=3)
     rows = run_benchmark([root], 2, [3], tmp_path / "bench", jobs=1, progress=False,
-                         policies=["supervised", str(copy)], settings={"window": 20})
+                         policies=["supervised", "fixed-window", str(copy)],
+                         settings={"window": 20})
     test = {(r["policy"], r["trial"]): r["map_test"] for r in rows}
     expected = [100 * (test["maskable_ppo:agent_s0", t] - test["supervised", t]) for t in (0, 1)]
     assert gains[64] == gains[steps] == pytest.approx(expected, abs=1e-9)
+    assert level == pytest.approx(
+        [100 * (test["fixed-window", t] - test["supervised", t]) for t in (0, 1)], abs=1e-9)
     out = tmp_path / "curves.png"
     assert main(["curves", "--models", str(copy), "--out", str(out), "--heldout", str(root),
-                 "--trials", "1", "--window", "20"]) == 0
+                 "--trials", "1", "--window", "20", "--reference", "fixed-window"]) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    capsys.readouterr()
+    assert main(["curves", "--models", str(copy), "--out", str(out),
+                 "--reference", "fixed-window"]) == 2
+    assert "give --heldout too" in capsys.readouterr().err
+    assert main(["curves", "--models", str(copy), "--out", str(out), "--heldout", str(root),
+                 "--reference", "no-such-policy"]) == 2
+    assert "no-such-policy" in capsys.readouterr().err
 
 
 def _stop_at(steps: int):

@@ -287,19 +287,35 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 def _cmd_curves(args: argparse.Namespace) -> int:
     from baselines.plots import plot_learning_curves
 
-    heldout, heldout_name = None, None
+    heldout, heldout_name, references = None, None, {}
+    if args.reference and args.heldout is None:
+        raise ValueError("--reference draws a level on the held-out panel: give --heldout too")
     if args.heldout is not None:
-        from baselines.agents import heldout_gains
+        from baselines.agents import heldout_gains, heldout_reference_gains
+        from baselines.benchmark import check_policies
+        from baselines.evaluation import run_record
         from wsl_gym._progress import progress_bar
         from wsl_gym.envs.assets import resolve_scenario
 
+        names = [n for n in (args.reference or "").split(",") if n]
+        check_policies(names)  # unknown names refused before any episode
+        budgets = {run_record(m).get("config", {}).get("env", {}).get("budget")
+                   for m in args.models}
+        if names and len(budgets) != 1:
+            raise ValueError(f"--reference: the models trained at different budgets "
+                             f"({sorted(map(str, budgets))}); draw them apart")
         scenario = resolve_scenario(args.heldout)
         heldout, heldout_name = {}, Path(str(args.heldout)).name
-        with progress_bar(len(args.models), desc="models on the held-out scenario") as bar:
+        with progress_bar(len(args.models) + len(names),
+                          desc="models on the held-out scenario") as bar:
             for model in args.models:
                 heldout[str(model)] = heldout_gains(model, scenario, args.trials, args.window)
                 bar.update()
-    seeds = plot_learning_curves(args.models, args.out, heldout, heldout_name)
+            for name in names:
+                references[name] = heldout_reference_gains(name, scenario, args.trials,
+                                                           args.window, *budgets)
+                bar.update()
+    seeds = plot_learning_curves(args.models, args.out, heldout, heldout_name, references)
     print(f"learning curves of {len(seeds)} agent(s) "
           f"({', '.join(f'{name}: {n} seed(s)' for name, n in sorted(seeds.items()))}) "
           f"written to {args.out}")
@@ -732,6 +748,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also play every checkpoint on this held-out scenario (preset name or "
                    "dir) at its training budget and draw its test mAP gain over the seed")
     p.add_argument("--trials", type=int, default=3, help="with --heldout: trials per checkpoint")
+    p.add_argument("--reference", default=None, metavar="POLICIES",
+                   help="with --heldout: comma-separated heuristics (benchmark policy names, "
+                   "e.g. adaptive-window,adaptive-window+ss-positives) played on the same "
+                   "trials at the models' training budget, each drawn as a level line")
     _add_window_argument(p)
     p.set_defaults(func=_cmd_curves)
 
