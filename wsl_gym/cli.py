@@ -760,7 +760,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="why the policies score what they score (hidden ground truth, after the fact)",
         description="From a benchmark folder's results.json, write diagnostics.md: per "
         "policy the kinds of the final model's top test detections (correct, localisation, "
-        "confusion, background) and its pseudo-labels' precision and recall; per AL policy "
+        "confusion, background), its pseudo-labels' precision and recall and its "
+        "pseudo-label actions (how many, where in the window; a learned agent's seeds "
+        "pooled); per AL policy "
         "and budget what the queried frames cover (classes, sequences, k-centre cost of the "
         "image features) on each --scenario.",
     )
