@@ -447,7 +447,8 @@ def write_results(rows: list[dict], out: str | Path, seconds: float) -> None:
     fields = ["scenario", "policy", "budget", "trial", "map_val", "map_test",
               "queries_used", "pseudo_labeled", "pseudo_negatives",
               "pseudo_negatives_on_objects", "pseudo_negatives_near_objects", "pseudo_boxes",
-              "pseudo_boxes_correct", "pseudo_objects", "return", "wall_seconds"]
+              "pseudo_boxes_correct", "pseudo_objects", "return", "wall_seconds",
+              "civ_trials", "civ_extracted"]
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore")
     writer.writeheader()

@@ -86,6 +86,7 @@ def run_episode(policy: Policy, env, seed: int, options: dict | None = None) -> 
     """One episode of ``policy`` on ``env`` from ``reset(seed=seed, options=options)``; its
     summary row."""
     start = time.perf_counter()
+    civ_before = getattr(env.unwrapped, "civ_counts", (0, 0))
     obs, info = env.reset(seed=seed, options=options)
     first_frame = info["frame_index"]
     policy.reset(env)
@@ -102,6 +103,9 @@ def run_episode(policy: Policy, env, seed: int, options: dict | None = None) -> 
             pseudo.append(frame)
         else:
             skipped += 1
+    # what CIV cost: its trials, and the stitched images extracted for them (the others
+    # came from the caches, so this depends on what earlier episodes left there)
+    civ_after = getattr(env.unwrapped, "civ_counts", (0, 0))
     return {
         "policy": getattr(policy, "name", type(policy).__name__), "seed": seed,
         "map_val": info["map_val"],
@@ -118,4 +122,5 @@ def run_episode(policy: Policy, env, seed: int, options: dict | None = None) -> 
         "pseudo_label_actions": len(pseudo), "pseudo_label_frames": pseudo,
         "frames": len(queried) + len(pseudo) + skipped,
         "wall_seconds": time.perf_counter() - start,
+        "civ_trials": civ_after[0] - civ_before[0], "civ_extracted": civ_after[1] - civ_before[1],
     }

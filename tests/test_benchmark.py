@@ -23,8 +23,11 @@ def test_rerun_gives_the_same_numbers_and_all_files(tiny_features, tmp_path):
     assert len(a) == 3
     for ra, rb in zip(a, b, strict=True):
         for key in ("policy", "budget", "map_val", "map_test", "queries_used",
-                    "queried_frames", "pseudo_labeled"):
+                    "queried_frames", "pseudo_labeled", "civ_trials"):
             assert ra[key] == rb[key]
+        assert rb["civ_extracted"] <= ra["civ_extracted"] <= ra["civ_trials"]  # b: cached
+    # only the SS policy runs CIV
+    assert [r["civ_trials"] > 0 for r in a] == [False, False, True]
     for name in ("results.json", "results.csv", "table1.md", "fig3_tiny.png",
                  "al_ss_tiny.png"):
         assert (tmp_path / "a" / name).stat().st_size > 0

@@ -36,9 +36,11 @@ def root(tiny_features):
 
 
 def _rows(out) -> list[dict]:
-    """results.json's rows less their wall-clock time."""
+    """results.json's rows less their costs (wall-clock time, and the stitched images CIV
+    extracted: a second run finds the first one's in the cache)."""
     rows = json.loads((out / "results.json").read_text())["rows"]
-    return [{k: v for k, v in r.items() if k != "wall_seconds"} for r in rows]
+    return [{k: v for k, v in r.items() if k not in ("wall_seconds", "civ_extracted")}
+            for r in rows]
 
 
 def test_the_ray_engine_writes_the_process_pools_rows(root, tmp_path):
