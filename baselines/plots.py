@@ -145,7 +145,8 @@ def plot_learning_curves(models: list[str | Path], path: str | Path,
             ax.fill_between(steps, values.min(0), values.max(0), color=colour, alpha=0.2)
         if curves_of is gains:
             for k, (name, levels) in enumerate(sorted((references or {}).items())):
-                ax.axhline(float(np.mean(levels)), color="black", linestyle=("--", ":", "-.")[k % 3],
+                ax.axhline(float(np.mean(levels)), color="black",
+                           linestyle=("--", ":", "-.")[k % 3],
                            label=f"{name} ({len(levels)} trial{'s' * (len(levels) > 1)})")
         ax.set_xlabel("env steps")
         ax.set_ylabel(ylabel)
