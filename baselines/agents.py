@@ -749,13 +749,15 @@ def checkpoints(model: str | Path) -> list[tuple[int, Path]]:
     return sorted(found) + [(run_record(model)["env_steps"], model)]
 
 
-def heldout_gains(model: str | Path, scenario: str | Path, trials: int, window: int | None
-                  ) -> dict[int, list[float]]:
+def heldout_gains(model: str | Path, scenario: str | Path, trials: int, window: int | None,
+                  seed_maps: dict | None = None) -> dict[int, list[float]]:
     """Held-out test mAP gain (points over the seed alone, Supervised, of the same trial)
     of each checkpoint of ``model`` (:func:`checkpoints`), per trial: each plays the
     benchmark's episode of ``trials`` trials on ``scenario`` at its training budget (the
     env's ``budget``; ``wsl-gym train --budget 10,40`` records the largest), with
-    its training env settings, frames ``window`` at a time (None: whole streams)."""
+    its training env settings, frames ``window`` at a time (None: whole streams).
+    ``seed_maps``: a dict shared between calls on the same scenario and window, so that
+    each trial's Supervised episode is played once."""
     record = run_record(model)
     if not record.get("config"):
         raise FileNotFoundError(f"no run record {Path(model).with_suffix('.json')} beside "
@@ -767,7 +769,8 @@ def heldout_gains(model: str | Path, scenario: str | Path, trials: int, window: 
               for steps, path in checkpoints(model)]
     gains: dict[int, list[float]] = {}
     for trial in range(trials):
-        env, seed_map = _heldout_trial(scenario, trial, window, settings.get("observation", "v0"))
+        env, seed_map = _heldout_trial(scenario, trial, window, seed_maps,
+                                       settings.get("observation", "v0"))
         for steps, agent in agents:
             row = run_episode(agent, env, seed=trial,
                               options={"budget": settings["budget"], **agent.episode_options()})
@@ -777,15 +780,17 @@ def heldout_gains(model: str | Path, scenario: str | Path, trials: int, window: 
 
 
 def heldout_reference_gains(policy: str, scenario: str | Path, trials: int,
-                            window: int | None, budget: int) -> list[float]:
+                            window: int | None, budget: int, seed_maps: dict | None = None
+                            ) -> list[float]:
     """Held-out test mAP gain (points over the seed alone of the same trial) of the
     heuristic ``policy`` (:func:`baselines.benchmark.make_policy`) at ``budget``, per trial:
-    the episodes :func:`heldout_gains` plays, a level to set the checkpoints against."""
+    the episodes :func:`heldout_gains` plays, a level to set the checkpoints against
+    (``seed_maps`` as there)."""
     from baselines.benchmark import make_policy
 
     gains = []
     for trial in range(trials):
-        env, seed_map = _heldout_trial(scenario, trial, window)
+        env, seed_map = _heldout_trial(scenario, trial, window, seed_maps)
         heuristic = make_policy(policy, trial)
         row = run_episode(heuristic, env, seed=trial,
                           options={"budget": budget, **heuristic.episode_options()})
@@ -795,14 +800,18 @@ def heldout_reference_gains(policy: str, scenario: str | Path, trials: int,
 
 
 def _heldout_trial(scenario: str | Path, trial: int, window: int | None,
-                   observation: str = "v0") -> tuple[gym.Env, float]:
+                   seed_maps: dict | None, observation: str = "v0") -> tuple[gym.Env, float]:
     """The benchmark's env of ``trial`` on ``scenario`` and the test mAP of its seed alone
-    (Supervised)."""
+    (Supervised; taken from ``seed_maps`` when it holds the trial, else played and kept
+    there: it does not depend on the observation)."""
     from baselines.benchmark import paper_policies
 
     env = gym.make(wsl_gym.ENV_IDS[0], scenario=scenario, seed=trial, observation=observation,
                    **({} if window is None else {"window": window}))
-    supervised = paper_policies()["supervised"][0](trial)
-    seed_map = run_episode(supervised, env, seed=trial,
-                           options={"budget": 0, **supervised.episode_options()})["map_test"]
-    return env, seed_map
+    seed_maps = {} if seed_maps is None else seed_maps
+    key = (str(scenario), trial, window)
+    if key not in seed_maps:
+        supervised = paper_policies()["supervised"][0](trial)
+        seed_maps[key] = run_episode(supervised, env, seed=trial, options={
+            "budget": 0, **supervised.episode_options()})["map_test"]
+    return env, seed_maps[key]

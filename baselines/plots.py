@@ -129,13 +129,13 @@ def plot_learning_curves(models: list[str | Path], path: str | Path,
         if heldout is not None:
             gains.setdefault(name, []).append(
                 {t: float(np.mean(g)) for t, g in heldout[str(model)].items()})
-    panels = [("validation return", "val mAP points gained - label cost", agents)]
+    panels = [("validation return", "val mAP points gained - label cost", agents, {})]
     if heldout is not None:
         panels.append((f"held out ({heldout_name}): test mAP gain", "test mAP points over the "
-                       "seed alone", gains))
+                       "seed alone", gains, references or {}))
     fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), dpi=120,
                              squeeze=False)
-    for ax, (title, ylabel, curves_of) in zip(axes[0], panels, strict=True):
+    for ax, (title, ylabel, curves_of, levels_of) in zip(axes[0], panels, strict=True):
         for k, (name, curves) in enumerate(sorted(curves_of.items())):
             steps = sorted(set.intersection(*(set(c) for c in curves)))
             values = np.array([[c[t] for t in steps] for c in curves])
@@ -143,11 +143,9 @@ def plot_learning_curves(models: list[str | Path], path: str | Path,
             ax.plot(steps, values.mean(0), color=colour, marker=".",
                     label=f"{name} ({len(curves)} seed{'s' * (len(curves) > 1)})")
             ax.fill_between(steps, values.min(0), values.max(0), color=colour, alpha=0.2)
-        if curves_of is gains:
-            for k, (name, levels) in enumerate(sorted((references or {}).items())):
-                ax.axhline(float(np.mean(levels)), color="black",
-                           linestyle=("--", ":", "-.")[k % 3],
-                           label=f"{name} ({len(levels)} trial{'s' * (len(levels) > 1)})")
+        for k, (name, levels) in enumerate(sorted(levels_of.items())):
+            ax.axhline(float(np.mean(levels)), color="black", linestyle=("--", ":", "-.")[k % 3],
+                       label=f"{name} ({len(levels)} trial{'s' * (len(levels) > 1)})")
         ax.set_xlabel("env steps")
         ax.set_ylabel(ylabel)
         ax.set_title(f"{title} (band: lowest to highest seed)", fontsize=9)

@@ -259,8 +259,11 @@ def test_heldout_gains_are_the_benchmarks_gain_over_supervised(model, root, tmp_
     (tmp_path / "agent_s0_checkpoints" / "agent_s0_64_steps.zip").write_bytes(model.read_bytes())
     steps = json.loads(model.with_suffix(".json").read_text())["env_steps"]
     assert [s for s, _ in checkpoints(copy)] == [64, steps]
-    gains = heldout_gains(copy, root, trials=2, window=20)
-    level = heldout_reference_gains("fixed-window", root, trials=2, window=20, budget=3)
+    seed_maps = {}  # shared: each trial's Supervised episode played once
+    gains = heldout_gains(copy, root, trials=2, window=20, seed_maps=seed_maps)
+    assert sorted(seed_maps) == [(str(root), 0, 20), (str(root), 1, 20)]
+    level = heldout_reference_gains("fixed-window", root, trials=2, window=20, budget=3,
+                                    seed_maps=seed_maps)
     rows = run_benchmark([root], 2, [3], tmp_path / "bench", jobs=1, progress=False,
                          policies=["supervised", "fixed-window", str(copy)],
                          settings={"window": 20})

@@ -305,15 +305,17 @@ def _cmd_curves(args: argparse.Namespace) -> int:
             raise ValueError(f"--reference: the models trained at different budgets "
                              f"({sorted(map(str, budgets))}); draw them apart")
         scenario = resolve_scenario(args.heldout)
-        heldout, heldout_name = {}, Path(str(args.heldout)).name
+        heldout, heldout_name, seed_maps = {}, Path(str(args.heldout)).name, {}
         with progress_bar(len(args.models) + len(names),
                           desc="models on the held-out scenario") as bar:
             for model in args.models:
-                heldout[str(model)] = heldout_gains(model, scenario, args.trials, args.window)
+                heldout[str(model)] = heldout_gains(model, scenario, args.trials, args.window,
+                                                    seed_maps)
                 bar.update()
             for name in names:
+                (budget,) = budgets
                 references[name] = heldout_reference_gains(name, scenario, args.trials,
-                                                           args.window, *budgets)
+                                                           args.window, budget, seed_maps)
                 bar.update()
     seeds = plot_learning_curves(args.models, args.out, heldout, heldout_name, references)
     print(f"learning curves of {len(seeds)} agent(s) "
