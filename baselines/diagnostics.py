@@ -135,7 +135,7 @@ def errors_table(rows: Sequence[dict]) -> str:
              "near objects | pseudo-label actions | pseudo-label actions at (median, last) |",
              "|---|---|---|---|---|" + "---|" * len(ERROR_KINDS) + "---|---|---|---|---|"]
     keys = sorted({(r["scenario"], agent_group(r["policy"]), r["budget"]) for r in rows
-                   if r.get("test_errors")}, key=lambda k: (k[0], _order(k[1]), k[2]))
+                   if r.get("test_errors")}, key=lambda k: (k[0], _order(k[1]), k[1], k[2]))
     for scenario, policy, budget in keys:
         runs = [r for r in rows if (r["scenario"], agent_group(r["policy"]), r["budget"]) ==
                 (scenario, policy, budget) and r.get("test_errors")]
