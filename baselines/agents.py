@@ -737,27 +737,38 @@ def load_agent(path: str | Path, env: gym.Env | None = None,
                     deterministic=deterministic or acts_greedily(type(model)))
 
 
-def checkpoints(model: str | Path) -> list[tuple[int, Path]]:
+def checkpoints(model: str | Path, every: int | None = None) -> list[tuple[int, Path]]:
     """``(env steps, path)`` of a trained model's checkpoints (``<out>_checkpoints/``, as
-    :func:`train` writes them) and of the final model, in training order."""
+    :func:`train` writes them) and of the final model, in training order. ``every``: of the
+    checkpoints, only the first at or past each multiple of ``every`` env steps (0
+    included: the first one is kept)."""
+    if every is not None and every < 1:
+        raise ValueError(f"every must be a positive number of env steps, not {every}")
     model = Path(model)
     found = []
     for path in checkpoint_folder(model).glob(checkpoint_file(model.stem, "*")):
         steps = path.stem[len(model.stem) + 1:-len("_steps")]
         if steps.isdigit():
             found.append((int(steps), path))
-    return sorted(found) + [(run_record(model)["env_steps"], model)]
+    found.sort()
+    if every is not None:
+        kept = {}
+        for steps, path in found:
+            kept.setdefault(steps // every, (steps, path))
+        found = [kept[k] for k in sorted(kept)]
+    return found + [(run_record(model)["env_steps"], model)]
 
 
 def heldout_gains(model: str | Path, scenario: str | Path, trials: int, window: int | None,
-                  seed_maps: dict | None = None) -> dict[int, list[float]]:
+                  seed_maps: dict | None = None, every: int | None = None
+                  ) -> dict[int, list[float]]:
     """Held-out test mAP gain (points over the seed alone, Supervised, of the same trial)
     of each checkpoint of ``model`` (:func:`checkpoints`), per trial: each plays the
     benchmark's episode of ``trials`` trials on ``scenario`` at its training budget (the
     env's ``budget``; ``wsl-gym train --budget 10,40`` records the largest), with
     its training env settings, frames ``window`` at a time (None: whole streams).
     ``seed_maps``: a dict shared between calls on the same scenario and window, so that
-    each trial's Supervised episode is played once."""
+    each trial's Supervised episode is played once. ``every``: as :func:`checkpoints`'s."""
     record = run_record(model)
     if not record.get("config"):
         raise FileNotFoundError(f"no run record {Path(model).with_suffix('.json')} beside "
@@ -766,7 +777,7 @@ def heldout_gains(model: str | Path, scenario: str | Path, trials: int, window: 
     cls, settings = algorithm(config["algo"]), config["env"]
     agents = [(steps, SB3Agent(cls.load(path, device="cpu"), name=path.stem,
                                trained_with=settings, deterministic=acts_greedily(cls)))
-              for steps, path in checkpoints(model)]
+              for steps, path in checkpoints(model, every)]
     gains: dict[int, list[float]] = {}
     for trial in range(trials):
         env, seed_map = _heldout_trial(scenario, trial, window, seed_maps,

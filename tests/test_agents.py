@@ -285,6 +285,29 @@ def test_heldout_gains_are_the_benchmarks_gain_over_supervised(model, root, tmp_
     assert "no-such-policy" in capsys.readouterr().err
 
 
+def test_checkpoints_every_keeps_the_first_past_each_multiple(model, tmp_path, capsys):
+    """`every` thins the checkpoints a held-out curve plays: the first at or past each
+    multiple of it (the first checkpoint included), then the final model; `--every`
+    without `--heldout` is refused."""
+    copy = tmp_path / "agent_s0.zip"
+    copy.write_bytes(model.read_bytes())
+    copy.with_suffix(".json").write_text(model.with_suffix(".json").read_text())
+    folder = tmp_path / "agent_s0_checkpoints"
+    folder.mkdir()
+    saved = [12, 20, 31, 40, 41, 52, 95]
+    for steps in saved:
+        (folder / f"agent_s0_{steps}_steps.zip").write_bytes(b"")
+    final = json.loads(model.with_suffix(".json").read_text())["env_steps"]
+    assert [s for s, _ in checkpoints(copy)] == [*saved, final]
+    assert [s for s, _ in checkpoints(copy, every=20)] == [12, 20, 40, 95, final]
+    assert [s for s, _ in checkpoints(copy, every=1000)] == [12, final]
+    with pytest.raises(ValueError, match="positive"):
+        checkpoints(copy, every=0)
+    assert main(["curves", "--models", str(copy), "--out", str(tmp_path / "c.png"),
+                 "--every", "20"]) == 2
+    assert "give --heldout too" in capsys.readouterr().err
+
+
 def _stop_at(steps: int):
     """A ResumableCheckpoints._on_step that kills the run once it reaches ``steps``."""
     def on_step(self) -> bool:

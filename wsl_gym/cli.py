@@ -290,6 +290,8 @@ def _cmd_curves(args: argparse.Namespace) -> int:
     heldout, heldout_name, references = None, None, {}
     if args.reference and args.heldout is None:
         raise ValueError("--reference draws a level on the held-out panel: give --heldout too")
+    if args.every is not None and args.heldout is None:
+        raise ValueError("--every thins the checkpoints played held out: give --heldout too")
     if args.heldout is not None:
         from baselines.agents import heldout_gains, heldout_reference_gains
         from baselines.benchmark import check_policies
@@ -310,7 +312,7 @@ def _cmd_curves(args: argparse.Namespace) -> int:
                           desc="models on the held-out scenario") as bar:
             for model in args.models:
                 heldout[str(model)] = heldout_gains(model, scenario, args.trials, args.window,
-                                                    seed_maps)
+                                                    seed_maps, args.every)
                 bar.update()
             for name in names:
                 (budget,) = budgets
@@ -754,6 +756,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --heldout: comma-separated heuristics (benchmark policy names, "
                    "e.g. adaptive-window,adaptive-window+ss-positives) played on the same "
                    "trials at the models' training budget, each drawn as a level line")
+    p.add_argument("--every", type=_positive_int, default=None, metavar="STEPS",
+                   help="with --heldout: play only the first checkpoint at or past each "
+                   "multiple of STEPS env steps, and the final model (fewer episodes where "
+                   "each is slow, e.g. with CIV; default: every checkpoint)")
     _add_window_argument(p)
     p.set_defaults(func=_cmd_curves)
 
