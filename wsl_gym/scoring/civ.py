@@ -315,15 +315,17 @@ class CrossImageValidator:
         return self._targets_of[c]
 
     def _name(self, path: Path) -> str:
-        """How a key names the image at ``path``: its folder (resolved once) relative to
-        ``root`` when it lies there, else its resolved absolute folder, and its name."""
-        folder = Path(path).parent
-        if folder not in self._names:
-            resolved = folder.resolve()
-            inside = self.root is not None and resolved.is_relative_to(self.root)
-            self._names[folder] = (resolved.relative_to(self.root).as_posix() if inside
-                                   else resolved.as_posix())
-        return PurePosixPath(self._names[folder], Path(path).name).as_posix()
+        """How a key names the image at ``path`` (worked out once per path, ~60 µs; a frame
+        names its trials' images again each time it is planned): its resolved folder
+        relative to ``root`` when it lies there, else its resolved absolute folder, and
+        its name."""
+        name = self._names.get(path)
+        if name is None:
+            folder = Path(path).parent.resolve()
+            inside = self.root is not None and folder.is_relative_to(self.root)
+            base = folder.relative_to(self.root) if inside else folder
+            name = self._names[path] = PurePosixPath(base.as_posix(), Path(path).name).as_posix()
+        return name
 
     def _image(self, path: Path) -> np.ndarray:
         if path not in self._images:
