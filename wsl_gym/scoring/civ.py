@@ -315,10 +315,9 @@ class CrossImageValidator:
         return self._targets_of[c]
 
     def _name(self, path: Path) -> str:
-        """How a key names the image at ``path`` (worked out once per path, ~60 µs; a frame
-        names its trials' images again each time it is planned): its resolved folder
-        relative to ``root`` when it lies there, else its resolved absolute folder, and
-        its name."""
+        """How a key names the image at ``path`` (worked out once per path: a frame names
+        its trials' images again each time it is planned): its resolved folder relative to
+        ``root`` when it lies there, else its resolved absolute folder, and its name."""
         name = self._names.get(path)
         if name is None:
             folder = Path(path).parent.resolve()
