@@ -238,8 +238,7 @@ class _ProgressBar(BaseCallback):
         self.total, self.done = total, done
 
     def _on_training_start(self) -> None:
-        self.bar = progress_bar(self.total, "train")
-        self.bar.unit = "step"
+        self.bar = progress_bar(self.total, "train", unit="step")
         self.bar.update(self.done)
 
     def _on_step(self) -> bool:

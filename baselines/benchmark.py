@@ -314,7 +314,7 @@ def run_benchmark(scenarios: Sequence[str | Path], trials: int, budgets: Sequenc
 
     if queue and (jobs > 1 or engine == "ray") and address is None:  # a cluster's own
         _make_seeds(queue, progress)
-    with progress_bar(len(queue), "benchmark", enabled=progress) as bar:
+    with progress_bar(len(queue), "benchmark", enabled=progress, unit="episode") as bar:
         if queue:
             run = _ray_rows(queue, jobs, address) if engine == "ray" else _pool_rows(queue, jobs)
             for row in run:
@@ -334,7 +334,8 @@ def _make_seeds(queue: list[tuple], progress: bool) -> None:
     episodes, so the workers fit those when they get there."""
     envs = {(job[0], job[3], repr(sorted(job[4].items()))): job for job in queue}
     budget, made = seed_cache_budget(), defaultdict(dict)
-    with progress_bar(len(envs), "seed detectors", enabled=progress) as bar:
+    with progress_bar(len(envs), "seed detectors", enabled=progress,
+                      unit="detector") as bar:
         for scenario, _, _, trial, settings in envs.values():
             if sum(made[scenario].values()) <= budget:
                 env = _make_env(scenario, trial, settings, settings.get("observation", "v0"))

@@ -195,3 +195,26 @@ def test_a_reader_that_leaves_the_pipe_stops_the_command_quietly(monkeypatch, ca
     monkeypatch.setattr(cli, "_cmd_cache_list", closed)  # main builds its parser after this
     assert cli.main(["cache", "list"]) == 141
     assert capsys.readouterr().err == ""
+
+
+def test_progress_off_a_terminal_is_plain_lines_and_nothing_under_ci(monkeypatch, capsys):
+    """A log (stderr not a terminal: nohup, a batch job) gets whole lines, one per interval
+    and one at the end, with the count; ``CI=true`` gets nothing at all."""
+    from wsl_gym._progress import ProgressLines, progress_bar
+
+    monkeypatch.delenv("CI", raising=False)
+    with progress_bar(5, "benchmark", unit="episode") as bar:  # capsys: not a terminal
+        assert isinstance(bar, ProgressLines)
+        for _ in range(5):
+            bar.update()
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("benchmark: 100%") and "5/5" in lines[0]
+    with ProgressLines(3, "train", "step", interval=0.0) as bar:
+        for _ in range(3):
+            bar.update()
+    lines = capsys.readouterr().err.splitlines()
+    assert [line.split()[2] for line in lines] == ["1/3", "2/3", "3/3"]
+    monkeypatch.setenv("CI", "true")
+    with progress_bar(2, "benchmark") as bar:
+        bar.update(2)
+    assert capsys.readouterr().err == ""

@@ -309,7 +309,7 @@ def _cmd_curves(args: argparse.Namespace) -> int:
         scenario = resolve_scenario(args.heldout)
         heldout, heldout_name, seed_maps = {}, Path(str(args.heldout)).name, {}
         with progress_bar(len(args.models) + len(names),
-                          desc="models on the held-out scenario") as bar:
+                          desc="models on the held-out scenario", unit="model") as bar:
             for model in args.models:
                 heldout[str(model)] = heldout_gains(model, scenario, args.trials, args.window,
                                                     seed_maps, args.every)

@@ -34,7 +34,7 @@ def oracle_detector(seed: OnlineDetector, stream: FrameBank, progress: bool = Tr
                     ) -> OnlineDetector:
     """A copy of ``seed`` with every stream frame added with its ground truth, retrained."""
     oracle = seed.copy()
-    with progress_bar(len(stream), "oracle", enabled=progress) as bar:
+    with progress_bar(len(stream), "oracle", enabled=progress, unit="frame") as bar:
         for i in range(len(stream)):
             oracle.add(stream.ground_truth(i))
             bar.update()

@@ -103,7 +103,7 @@ def train_rpn(
                                                 pct_start=0.1)
     history = []
     n_pos_max = int(config.anchors_per_image * config.positive_fraction)
-    with progress_bar(steps, "rpn: training") as bar:
+    with progress_bar(steps, "rpn: training", unit="batch") as bar:
         for epoch in range(config.epochs):
             start, totals = time.perf_counter(), np.zeros(3)
             order = torch.randperm(len(frames), generator=gen).tolist()
