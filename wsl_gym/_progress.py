@@ -53,7 +53,7 @@ def progress_bar(total: int, desc: str, enabled: bool = True,
                  unit: str = "img") -> tqdm | ProgressLines:
     """Progress over ``total`` items: a tqdm bar on a terminal, :class:`ProgressLines` off
     one, nothing under CI or when not ``enabled``."""
-    if enabled and not _under_ci() and not sys.stderr.isatty():
+    shown = enabled and not _under_ci()
+    if shown and not sys.stderr.isatty():
         return ProgressLines(total, desc, unit)
-    return tqdm(total=total, desc=desc, disable=not (enabled and not _under_ci()),
-                unit=unit, dynamic_ncols=True)
+    return tqdm(total=total, desc=desc, disable=not shown, unit=unit, dynamic_ncols=True)
