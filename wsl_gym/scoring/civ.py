@@ -288,6 +288,7 @@ class CrossImageValidator:
         self.extractor = extractor
         self.root = None if root is None else Path(root).resolve()
         self._names: dict[Path, str] = {}
+        self._folders: dict[Path, str] = {}
         self.labeled = tuple(labeled)
         self.config = config or CIVConfig()
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
@@ -317,13 +318,18 @@ class CrossImageValidator:
     def _name(self, path: Path) -> str:
         """How a key names the image at ``path`` (worked out once per path: a frame names
         its trials' images again each time it is planned): its resolved folder relative to
-        ``root`` when it lies there, else its resolved absolute folder, and its name."""
+        ``root`` when it lies there, else its resolved absolute folder, and its name. A
+        folder is resolved once (a scenario's thousands of images lie in a few)."""
         name = self._names.get(path)
         if name is None:
-            folder = Path(path).parent.resolve()
-            inside = self.root is not None and folder.is_relative_to(self.root)
-            base = folder.relative_to(self.root) if inside else folder
-            name = self._names[path] = PurePosixPath(base.as_posix(), Path(path).name).as_posix()
+            parent = Path(path).parent
+            base = self._folders.get(parent)
+            if base is None:
+                folder = parent.resolve()
+                inside = self.root is not None and folder.is_relative_to(self.root)
+                base = self._folders[parent] = (
+                    folder.relative_to(self.root) if inside else folder).as_posix()
+            name = self._names[path] = PurePosixPath(base, Path(path).name).as_posix()
         return name
 
     def _image(self, path: Path) -> np.ndarray:
