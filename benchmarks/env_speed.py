@@ -12,10 +12,13 @@ no CIV) and >= 300 steps/s warm with CIV and pseudo-labels (``--window 300 --bud
 cache the first one filled). ``--seed-rows both`` also makes an env whose seed rows are
 int16 and plays each episode on both, alternating, then prints the int16 env's figure and
 its ratio to the float32 one's (the ``random policy`` line stays the float32 env's).
+``--repeat K`` then plays the timed episodes K more times in the same process (the first
+env's), each pass's figure with its ratio to the first time: a process's first read of a
+stored slot maps its pages (``benchmarks/civ_first_read.py``), later ones do not.
 
     python benchmarks/env_speed.py [--scenario large-shift] [--episodes 2] [--query-only]
         [--observation v1] [--civ-rows-in-memory] [--civ-rows float32|int16]
-        [--civ-proposals N] [--seed-rows float32|int16|both]
+        [--civ-proposals N] [--seed-rows float32|int16|both] [--repeat K]
 """
 
 from __future__ import annotations
@@ -62,6 +65,10 @@ def main() -> None:
                         help="CIVConfig.rows (default: the env's, float32)")
     parser.add_argument("--civ-proposals", type=int, default=None,
                         help="CIVConfig.proposals (default: the env's, all RoIs)")
+    parser.add_argument("--repeat", type=int, default=0,
+                        help="play the timed episodes again this many times in this process "
+                             "(every stitched image's slot read here before: the steady "
+                             "state of a long-lived process, as in training)")
     parser.add_argument("--seed-rows", default=SEED_ROWS, choices=["float32", "int16", "both"],
                         help=f"the env's seed_rows (default {SEED_ROWS}); both: float32 and "
                         "int16 envs, alternating")
@@ -101,6 +108,12 @@ def main() -> None:
     print(f"random policy: {rate:.0f} steps/s over {args.episodes} episodes (goal {goal}; "
           f"slowest episode {min(rates):.0f}); skip-only {floor:.0f} steps/s "
           f"(ratio {rate / floor:.2f})")
+    for r in range(args.repeat):
+        steps, seconds = map(sum, zip(*(run(env, "random", k + 1)
+                                        for k in range(args.episodes)), strict=True))
+        again = steps / seconds
+        print(f"the same episodes again in this process ({r + 1} of {args.repeat}): "
+              f"{again:.0f} steps/s (ratio to the first time {again / rate:.2f})")
     if len(kinds) == 2:
         print(f"seed rows int16: {rate_of['int16']:.0f} steps/s over the same episodes, "
               f"alternating (ratio to float32 {rate_of['int16'] / rate:.2f})")
