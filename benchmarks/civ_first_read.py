@@ -33,7 +33,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from wsl_gym.scoring.civ_store import _SUM, FILE_HEADER, MAGIC, SLOT_HEADER, RowsStore, _checksum
+from wsl_gym.scoring.civ_store import (
+    _SUM,
+    _TALLY,
+    MAGIC,
+    SLOT_HEADER,
+    RowsStore,
+    _checksum,
+)
 
 HELD = 16
 """Copies held before the reference reads them (16 slots, 24 MB, read in between)."""
@@ -45,7 +52,7 @@ def _open(scenario: Path) -> RowsStore:
         raise SystemExit(f"no float32 CIV rows store under {scenario}/features/civ: run "
                          "benchmarks/env_speed.py on it first")
     with open(stores[0] / "slots", "rb") as f:
-        layout = json.loads(f.read(FILE_HEADER)[len(MAGIC):1024].rstrip(b"\0"))
+        layout = json.loads(f.read(_TALLY)[len(MAGIC):].rstrip(b"\0"))  # the JSON layout
     return RowsStore(stores[0], "float32", layout["P"], layout["M"], layout["r"],
                      capacity=10**13)
 
