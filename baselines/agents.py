@@ -41,7 +41,7 @@ from stable_baselines3.common.vec_env import (
 import wsl_gym
 from baselines.evaluation import SB3Agent, model_algo, run_episode, run_record
 from wsl_gym import zoo
-from wsl_gym._fork import main_not_reimported
+from wsl_gym._fork import forkserver_context, main_not_reimported
 from wsl_gym._io import Claim, atomic_write_bytes, atomic_write_json
 from wsl_gym._progress import progress_bar
 from wsl_gym.envs import PacingShaping, SB3VecEnv, StreamLabelingVectorEnv
@@ -227,6 +227,7 @@ def make_vec_env(scenario: str, settings: dict | Sequence[dict], n_envs: int, se
     if n_envs == 1 or in_process:
         return CachedActionMasks(DummyVecEnv(fns))
     with main_not_reimported():
+        forkserver_context(__name__)  # the envs' makers; SB3 takes the context by name
         return CachedActionMasks(SubprocVecEnv(fns, start_method="forkserver"))
 
 

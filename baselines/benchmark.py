@@ -24,7 +24,6 @@ import importlib
 import inspect
 import io
 import json
-import multiprocessing
 import os
 import sys
 import time
@@ -50,7 +49,7 @@ from baselines.policies import (
     UniformRandom,
 )
 from wsl_gym import zoo
-from wsl_gym._fork import main_not_reimported
+from wsl_gym._fork import forkserver_context, main_not_reimported
 from wsl_gym._io import atomic_write_bytes, atomic_write_json
 from wsl_gym._progress import progress_bar
 from wsl_gym.envs.assets import seed_cache_budget, seed_cache_bytes
@@ -351,7 +350,7 @@ def _pool_rows(queue: list[tuple], jobs: int) -> Iterator[dict]:
     if jobs == 1:
         yield from map(_episode, queue)
         return
-    ctx = multiprocessing.get_context("forkserver")
+    ctx = forkserver_context(__name__)  # the workers run _episode
     threads = max(1, (os.cpu_count() or 1) // jobs)  # no oversubscription
     with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_init_worker,
                              initargs=(threads, sys.path)) as pool:

@@ -8,7 +8,6 @@ benchmark by its import path or an entry point (:func:`baselines.benchmark.polic
 from __future__ import annotations
 
 import numpy as np
-from sklearn.cluster import KMeans as _KMeans
 
 from wsl_gym.envs import Action
 from wsl_gym.envs.stream_labeling import OBSERVATION_NAMES
@@ -121,6 +120,8 @@ class KMeans(UniformRandom):
         self.chosen = set()
         if k == 0:
             return
+        from sklearn.cluster import KMeans as _KMeans  # 6 s of imports: here, not at start
+
         X = pool.image_features[frames].astype(np.float64)
         km = _KMeans(n_clusters=k, n_init=3, random_state=self.seed).fit(X)
         d = ((X[:, None, :] - km.cluster_centers_[None]) ** 2).sum(-1)

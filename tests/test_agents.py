@@ -519,8 +519,11 @@ def test_an_evaluation_runs_on_the_free_cores_and_records_its_cost(root, tmp_pat
             self.seen.append(torch.get_num_threads())
             return super()._on_step()
 
-    settings = {"window": 8, "budget": 3}
-    env = make_vec_env(str(root), {**settings, "stream_range": (0, 40)}, 1, 0)
+    settings = {"window": 8, "budget": 3, "civ": {"trials": 1, "min_successes": 1,
+                                                  "max_detections": 1}}
+    # the training env's own CIV (a cold extraction, ~50 s here) is not what is tested
+    env = make_vec_env(str(root), {**settings, "stream_range": (0, 40), "cross_validate": False},
+                       1, 0)
     evaluation = evaluation_on_free_cores(Spy, 3)(
         validation_env(TrainConfig(scenario=str(root), env=settings), [(40, 60)], settings),
         n_eval_episodes=1, eval_freq=32, log_path=str(tmp_path), verbose=0)

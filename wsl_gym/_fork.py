@@ -14,14 +14,23 @@ children keep torch's thread count.
 Spawned and forkserver workers re-run the caller's ``__main__`` script before they work:
 :func:`main_not_reimported` hides it while workers start, for workers whose work is
 importable by module.
+
+A forkserver (one per process, started with its first worker) forks each worker from
+itself: :func:`forkserver_context` has it import the workers' modules once, so that its
+workers start with them imported (torch, SB3, scikit-learn: 5-15 s a worker here), and a
+second pool in the same process starts at once. It imports them and forks, never running
+torch, so it has no team to lose either; its other threads (the BLAS pool, pyarrow's
+allocator) only make its workers start on one torch thread, which they set after.
 """
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
+from multiprocessing.context import ForkServerContext
 from pathlib import Path
 
 _registered = False
@@ -75,3 +84,11 @@ def main_not_reimported() -> Iterator[None]:
         yield
     finally:
         main.__dict__.update(hidden)
+
+
+def forkserver_context(*modules: str) -> ForkServerContext:
+    """The forkserver context, its server importing ``modules`` before it forks a worker
+    (module docstring); a server this process started before keeps what it imported."""
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(list(modules))
+    return context
