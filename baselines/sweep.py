@@ -73,7 +73,9 @@ def sweep(algo: str, scenario: str | Path, timesteps: int, samples: int, out: st
             tune.with_resources(trainable, {"cpu": 1}),
             param_space={"set": tune.grid_search(list(range(samples))),
                          "seed": tune.grid_search(list(seeds))},
-            tune_config=tune.TuneConfig(metric="validation_return", mode="max"),
+            # a trial's process trains the next one: its imports and caches are made once
+            tune_config=tune.TuneConfig(metric="validation_return", mode="max",
+                                        reuse_actors=True),
             run_config=tune.RunConfig(name="sweep", storage_path=str(out / "ray"), verbose=0),
         ).fit()
     results = []
