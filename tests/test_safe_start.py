@@ -165,6 +165,25 @@ def test_benchmark_workers_start_from_python_stdin(started):
     assert code == 0 and "rows 2" in out, f"exited {code}:\n{out}\n{err[-3000:]}"
 
 
+PRELOADED = textwrap.dedent("""\
+    from concurrent.futures import ProcessPoolExecutor
+    from wsl_gym._fork import forkserver_context
+    seen = "'colorsys' in __import__('sys').modules"
+    for module in ("colorsys", "json"):
+        with ProcessPoolExecutor(1, mp_context=forkserver_context(module)) as pool:
+            print(pool.submit(eval, seen).result())
+""")
+"""Two pools, the first one's forkserver importing ``colorsys``, which nothing else here
+imports; the second pool is served by the same forkserver."""
+
+
+def test_forkserver_workers_start_with_its_modules_imported(tmp_path):
+    run = subprocess.run([sys.executable, "-c", PRELOADED], capture_output=True, text=True,
+                         env=_env(tmp_path), timeout=TIMEOUT)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert run.stdout.split() == ["True", "True"]
+
+
 def test_render_interrupted_midway_leaves_nothing_to_trust(tmp_path, monkeypatch):
     real, rendered = generate._render, []
 
