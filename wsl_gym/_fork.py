@@ -17,10 +17,10 @@ importable by module.
 
 A forkserver (one per process, started with its first worker) forks each worker from
 itself: :func:`forkserver_context` has it import the workers' modules once, so that its
-workers start with them imported (torch, SB3, scikit-learn: 5-15 s a worker here), and a
+workers start with them imported (torch, SB3 and the env: ~5 s a worker here), and a
 second pool in the same process starts at once. It imports them and forks, never running
-torch, so it has no team to lose either; its other threads (the BLAS pool, pyarrow's
-allocator) only make its workers start on one torch thread, which they set after.
+torch, so it has no team to lose either; its other threads (the BLAS libraries' pools)
+only make its workers start on one torch thread, which the library's workers then set.
 """
 
 from __future__ import annotations
