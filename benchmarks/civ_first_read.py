@@ -24,7 +24,6 @@ Figures are ms a slot and each one's ratio to the reference.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from collections import deque
@@ -35,11 +34,11 @@ import torch
 
 from wsl_gym.scoring.civ_store import (
     _SUM,
-    _TALLY,
-    MAGIC,
+    FILE_HEADER,
     SLOT_HEADER,
     RowsStore,
     _checksum,
+    header_layout,
 )
 
 HELD = 16
@@ -52,7 +51,7 @@ def _open(scenario: Path) -> RowsStore:
         raise SystemExit(f"no float32 CIV rows store under {scenario}/features/civ: run "
                          "benchmarks/env_speed.py on it first")
     with open(stores[0] / "slots", "rb") as f:
-        layout = json.loads(f.read(_TALLY)[len(MAGIC):].rstrip(b"\0"))  # the JSON layout
+        layout = header_layout(f.read(FILE_HEADER))
     return RowsStore(stores[0], "float32", layout["P"], layout["M"], layout["r"],
                      capacity=10**13)
 

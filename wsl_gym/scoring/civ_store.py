@@ -51,7 +51,7 @@ from wsl_gym._io import InUse, file_lock
 from wsl_gym.cache import cache_budget, gigabytes, seed_bytes
 from wsl_gym.detector.rows import quantise_rows
 
-__all__ = ["ROWS_KINDS", "RowsStore", "quantise_rows", "quantised_scores"]
+__all__ = ["ROWS_KINDS", "RowsStore", "header_layout", "quantise_rows", "quantised_scores"]
 
 ROWS_KINDS = ("float32", "int16")
 CIV_CACHE_BUDGET = "WSL_GYM_CIV_CACHE_GB"
@@ -149,6 +149,15 @@ def _bound_bytes() -> int:
     return bound
 
 
+def header_layout(head: bytes) -> dict | None:
+    """The layout (``kind``, ``P``, ``M``, ``r``, ``slot_bytes``) a store file's header
+    ``head`` (its first :data:`FILE_HEADER` bytes) records; None when it records none."""
+    try:
+        return json.loads(head[len(MAGIC):_TALLY].rstrip(b"\0"))
+    except ValueError:
+        return None
+
+
 class RowsStore:
     """The store of ``kind`` rows in directory ``path`` for ``P`` RoIs at most, ``M``
     centres and ``r`` refinement dims, holding at most ``capacity`` bytes of slots.
@@ -207,10 +216,7 @@ class RowsStore:
         if len(head) < FILE_HEADER or not head.startswith(MAGIC):
             raise ValueError(f"CIV rows store {self.file} is damaged (no store header); "
                              "delete its folder and it is made again")
-        try:
-            found = json.loads(head[len(MAGIC):_TALLY].rstrip(b"\0"))
-        except ValueError:
-            found = None
+        found = header_layout(head)
         if found != self.layout:
             raise ValueError(f"CIV rows store {self.file} has layout {found}, not "
                              f"{self.layout}; delete its folder and it is made again")
